@@ -1,0 +1,336 @@
+"""The world contract: the one place that defines units, limits, dynamics, frames and observations.
+
+The simulator, the MAVLink emulator and the onboard agent all import this module, so the three can
+never disagree about the physics, the observation layout or the MAVLink frame conventions.
+Everything is SI (metres, seconds, radians) and vectorised over any leading batch shape.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+
+# ---------------------------------------------------------------------------------------------
+# Time, airspace and event radii (SPEC.md "World"; shared by simulator, emulator and agent).
+# ---------------------------------------------------------------------------------------------
+DT: Final[float] = 0.1  # s, one control step
+AIRSPACE_X: Final[float] = 700.0  # m, x in [0, AIRSPACE_X] (east)
+AIRSPACE_Y: Final[float] = 600.0  # m, y in [0, AIRSPACE_Y] (north)
+GOAL_RADIUS: Final[float] = 40.0  # m, leader within this of the goal = success
+COLLISION_RADIUS: Final[float] = 20.0  # m, vehicle centre to obstacle centre below this = collision
+OBSTACLE_WARN_RADIUS: Final[float] = 40.0  # m, r_o = -2 band and the leader's O_flag radius
+BOUNDARY_MARGIN: Final[float] = 50.0  # m, r_e penalty band inside the airspace edge
+FORMATION_RADIUS: Final[float] = 50.0  # m, follower within this of the leader = in formation
+FORMATION_CLOSE_RADIUS: Final[float] = 40.0  # m, r_f2 = +100 band
+SPEED_MATCH_TOL: Final[float] = 1.0  # m/s, |v_L - v_F| below this = speed matched
+SENSOR_RANGE: Final[float] = 100.0  # m, proximity sensor range of the `extended` profile
+
+LEADER: Final[int] = 0
+FOLLOWER: Final[int] = 1
+
+
+@dataclass(frozen=True)
+class RoleLimits:
+    """Kinematic envelope of one role: speed range, acceleration and turn-rate bounds."""
+
+    v_min: float
+    v_max: float
+    u_max: float  # m/s^2, |u| <= u_max
+    omega_max: float  # rad/s, |omega| <= omega_max
+
+
+LEADER_LIMITS: Final = RoleLimits(v_min=10.0, v_max=20.0, u_max=3.0, omega_max=math.pi / 3)
+FOLLOWER_LIMITS: Final = RoleLimits(v_min=10.0, v_max=30.0, u_max=6.0, omega_max=math.pi / 3)
+ROLE_LIMITS: Final = {LEADER: LEADER_LIMITS, FOLLOWER: FOLLOWER_LIMITS}
+
+
+def limits_for(role: int | str) -> RoleLimits:
+    """Limits of a role given as LEADER/FOLLOWER or "leader"/"follower"."""
+    if isinstance(role, str):
+        role = {"leader": LEADER, "follower": FOLLOWER}.get(role, -1)
+    if role not in ROLE_LIMITS:
+        raise ValueError(f"unknown role {role!r}: expected 'leader' or 'follower'")
+    return ROLE_LIMITS[role]
+
+
+def limit_arrays(roles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-vehicle (v_min, v_max, u_max, omega_max) arrays for an integer role array."""
+    roles = np.asarray(roles)
+    is_leader = roles == LEADER
+    pick = lambda name: np.where(is_leader, getattr(LEADER_LIMITS, name), getattr(FOLLOWER_LIMITS, name))
+    return pick("v_min"), pick("v_max"), pick("u_max"), pick("omega_max")
+
+
+# ---------------------------------------------------------------------------------------------
+# Angles and dynamics (paper eq. 1).
+# ---------------------------------------------------------------------------------------------
+def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
+    """Wrap to (-pi, pi]."""
+    w = np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2.0 * np.pi)
+    return float(w) if np.ndim(w) == 0 else w
+
+
+def scale_action(a: np.ndarray, roles: np.ndarray) -> np.ndarray:
+    """Map normalised actions a in [-1, 1]^2 to physical [u m/s^2, omega rad/s] per role.
+
+    a has shape (..., 2) and roles broadcasts against a[..., 0]."""
+    a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
+    _, _, u_max, om_max = limit_arrays(np.broadcast_to(roles, a.shape[:-1]))
+    return np.stack([a[..., 0] * u_max, a[..., 1] * om_max], axis=-1)
+
+
+def unscale_action(phys: np.ndarray, roles: np.ndarray) -> np.ndarray:
+    """Inverse of scale_action (physical [u, omega] to [-1, 1]^2), clipped to the role's limits."""
+    phys = np.asarray(phys, dtype=np.float64)
+    _, _, u_max, om_max = limit_arrays(np.broadcast_to(roles, phys.shape[:-1]))
+    return np.clip(np.stack([phys[..., 0] / u_max, phys[..., 1] / om_max], axis=-1), -1.0, 1.0)
+
+
+def step_dynamics(
+    state: np.ndarray,
+    control: np.ndarray,
+    roles: np.ndarray,
+    dt: float = DT,
+    enforce_min_speed: bool = True,
+) -> np.ndarray:
+    """One explicit-Euler step of the unicycle model (paper eq. 1), vectorised.
+
+    state (..., 4) = [x, y, v, psi]; control (..., 2) = physical [u, omega], clipped to the
+    role's bounds. Position advances with the speed and heading of step t; then v is clipped to
+    the role's speed range and psi wrapped to (-pi, pi]. `enforce_min_speed=False` lets a
+    multirotor in hold brake below v_min (the emulator's hold/loiter); the policy never uses it.
+    """
+    state = np.asarray(state, dtype=np.float64)
+    control = np.asarray(control, dtype=np.float64)
+    v_min, v_max, u_max, om_max = limit_arrays(np.broadcast_to(roles, state.shape[:-1]))
+    u = np.clip(control[..., 0], -u_max, u_max)
+    om = np.clip(control[..., 1], -om_max, om_max)
+    x, y, v, psi = state[..., 0], state[..., 1], state[..., 2], state[..., 3]
+    lo = v_min if enforce_min_speed else 0.0
+    out = np.empty_like(state)
+    out[..., 0] = x + v * dt * np.cos(psi)
+    out[..., 1] = y + v * dt * np.sin(psi)
+    out[..., 2] = np.clip(v + u * dt, lo, v_max)
+    out[..., 3] = wrap_angle(psi + om * dt)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Frames: world (x east, y north, psi CCW from east) <-> MAVLink LOCAL_NED (x north, y east, z down,
+# yaw 0 = north, clockwise positive). MAVLINK.md "Frames and conventions".
+# ---------------------------------------------------------------------------------------------
+def world_to_ned(x, y, psi, altitude=0.0):
+    """World position, heading and altitude -> (north, east, down, yaw_ned)."""
+    return y, x, -altitude, wrap_angle(np.pi / 2 - psi)
+
+
+def ned_to_world(north, east, down, yaw_ned):
+    """(north, east, down, yaw_ned) -> world (x, y, psi, altitude)."""
+    return east, north, wrap_angle(np.pi / 2 - yaw_ned), -down
+
+
+def world_velocity_to_ned(v, psi):
+    """Speed v along world heading psi -> (v_north, v_east)."""
+    return v * np.sin(psi), v * np.cos(psi)
+
+
+def ned_velocity_to_world(v_north, v_east):
+    """(v_north, v_east) -> (speed, world heading of the velocity vector)."""
+    return np.hypot(v_north, v_east), np.arctan2(v_north, v_east)
+
+
+def turn_rate_to_ned(omega):
+    """World turn rate (CCW positive) -> NED yaw rate (clockwise positive)."""
+    return -omega
+
+
+def turn_rate_from_ned(yaw_rate_ned):
+    """NED yaw rate (clockwise positive) -> world turn rate (CCW positive)."""
+    return -yaw_rate_ned
+
+
+# ---------------------------------------------------------------------------------------------
+# Policy action <-> MAVLink setpoint. The agent turns [u, omega] into a setpoint; the emulator
+# turns the setpoint back into [u, omega] and flies step_dynamics, so both directions live here.
+# ---------------------------------------------------------------------------------------------
+def action_to_velocity_setpoint(v: float, psi: float, u: float, omega: float, role: int, dt: float = DT):
+    """[u, omega] at state (v, psi) -> NED velocity + yaw-rate setpoint (vn, ve, yaw_rate_ned).
+
+    The commanded velocity is the speed the vehicle reaches after one step, along the current
+    heading; the turn is carried by the yaw rate, as eq. 1 advances position before heading."""
+    lim = limits_for(role)
+    v_cmd = float(np.clip(v + np.clip(u, -lim.u_max, lim.u_max) * dt, lim.v_min, lim.v_max))
+    vn, ve = world_velocity_to_ned(v_cmd, psi)
+    return float(vn), float(ve), float(turn_rate_to_ned(np.clip(omega, -lim.omega_max, lim.omega_max)))
+
+
+def velocity_setpoint_to_action(v: float, v_sp_speed: float, yaw_rate_ned: float, role: int, dt: float = DT):
+    """Velocity + yaw-rate setpoint -> physical [u, omega] that tracks it within the role's limits."""
+    lim = limits_for(role)
+    u = float(np.clip((v_sp_speed - v) / dt, -lim.u_max, lim.u_max))
+    om = float(np.clip(turn_rate_from_ned(yaw_rate_ned), -lim.omega_max, lim.omega_max))
+    return u, om
+
+
+def yaw_setpoint_to_turn_rate(psi: float, yaw_target_ned: float, role: int, dt: float = DT) -> float:
+    """Absolute NED yaw target -> world turn rate that reaches it as fast as the role allows."""
+    lim = limits_for(role)
+    psi_target = wrap_angle(np.pi / 2 - yaw_target_ned)
+    return float(np.clip(wrap_angle(psi_target - psi) / dt, -lim.omega_max, lim.omega_max))
+
+
+# ---------------------------------------------------------------------------------------------
+# Observations (SPEC.md "Observations" and "Observation profiles").
+# ---------------------------------------------------------------------------------------------
+PROFILES: Final = ("paper", "extended")
+LEADER_OBS_FIELDS: Final = ("x", "y", "v", "psi", "goal_x", "goal_y", "obstacle_flag")
+FOLLOWER_OBS_FIELDS: Final = ("x", "y", "v", "psi", "leader_x", "leader_y", "leader_v")
+EXTENDED_FIELDS: Final = ("obstacle_range", "obstacle_bearing")
+OBS_UNITS: Final = {
+    "x": "m", "y": "m", "v": "m/s", "psi": "rad", "goal_x": "m", "goal_y": "m", "obstacle_flag": "0/1",
+    "leader_x": "m", "leader_y": "m", "leader_v": "m/s", "obstacle_range": "m", "obstacle_bearing": "rad",
+}
+FLAG_INDEX: Final = LEADER_OBS_FIELDS.index("obstacle_flag")
+
+
+def check_profile(profile: str) -> str:
+    if profile not in PROFILES:
+        raise ValueError(f"unknown observation profile {profile!r}: expected one of {PROFILES}")
+    return profile
+
+
+def obs_fields(role: int, profile: str) -> tuple[str, ...]:
+    """Names of the observation components of a role under a profile, in order."""
+    base = LEADER_OBS_FIELDS if role == LEADER else FOLLOWER_OBS_FIELDS
+    return base + (EXTENDED_FIELDS if check_profile(profile) == "extended" else ())
+
+
+def obs_dim(profile: str) -> int:
+    """Length of z_L and z_F (they are equal under both profiles)."""
+    return 7 + (2 if check_profile(profile) == "extended" else 0)
+
+
+def nearest_obstacle(pos: np.ndarray, obstacles: np.ndarray, obstacle_mask: np.ndarray | None = None):
+    """Distance to and index of the nearest obstacle centre.
+
+    pos (..., 2) and obstacles (..., O, 2) broadcast over their leading dimensions (insert an
+    axis for several vehicles: pos (E, V, 2) with obstacles[:, None] (E, 1, O, 2)); mask (..., O).
+    Returns (dist (...), idx (...)); with no valid obstacle the distance is +inf."""
+    pos = np.asarray(pos, dtype=np.float64)
+    obstacles = np.asarray(obstacles, dtype=np.float64)
+    d = np.linalg.norm(pos[..., None, :] - obstacles, axis=-1)
+    if obstacle_mask is not None:
+        d = np.where(np.asarray(obstacle_mask, dtype=bool), d, np.inf)
+    if d.shape[-1] == 0:
+        shape = d.shape[:-1]
+        return np.full(shape, np.inf), np.zeros(shape, dtype=np.int64)
+    idx = np.argmin(d, axis=-1)
+    return np.take_along_axis(d, idx[..., None], axis=-1)[..., 0], idx
+
+
+def proximity_reading(state: np.ndarray, obstacles: np.ndarray, obstacle_mask: np.ndarray | None = None):
+    """What the `extended` profile's proximity sensor reports: (range, bearing) of the nearest
+    obstacle centre, bearing relative to the vehicle heading, CCW positive. Nothing within
+    SENSOR_RANGE reads (SENSOR_RANGE, 0). Shapes as nearest_obstacle, state (..., 4)."""
+    state = np.asarray(state, dtype=np.float64)
+    obstacles = np.asarray(obstacles, dtype=np.float64)
+    dist, idx = nearest_obstacle(state[..., :2], obstacles, obstacle_mask)
+    if obstacles.shape[-2] == 0:
+        return np.full(dist.shape, SENSOR_RANGE), np.zeros(dist.shape)
+    obs_b = np.broadcast_to(obstacles, dist.shape + obstacles.shape[-2:])
+    nearest = np.take_along_axis(obs_b, idx[..., None, None], axis=-2)[..., 0, :]
+    rel = nearest - state[..., :2]
+    bearing = wrap_angle(np.arctan2(rel[..., 1], rel[..., 0]) - state[..., 3])
+    seen = dist < SENSOR_RANGE
+    return np.where(seen, dist, SENSOR_RANGE), np.where(seen, bearing, 0.0)
+
+
+def leader_observation(
+    leader_state: np.ndarray,
+    goal: np.ndarray,
+    obstacle_range: np.ndarray,
+    obstacle_bearing: np.ndarray,
+    profile: str,
+    noise: np.ndarray | None = None,
+) -> np.ndarray:
+    """z_L from the leader's state (..., 4), the goal (..., 2) and its nearest-obstacle reading.
+
+    The flag is 1 when the nearest obstacle centre is within OBSTACLE_WARN_RADIUS and carries no
+    noise; `noise` (..., obs_dim) is added to every other component."""
+    s = np.asarray(leader_state, dtype=np.float64)
+    rng = np.asarray(obstacle_range, dtype=np.float64)
+    flag = (rng < OBSTACLE_WARN_RADIUS).astype(np.float64)
+    parts = [s[..., 0], s[..., 1], s[..., 2], s[..., 3], np.asarray(goal)[..., 0], np.asarray(goal)[..., 1], flag]
+    if check_profile(profile) == "extended":
+        parts += [rng, np.asarray(obstacle_bearing, dtype=np.float64)]
+    z = np.stack(np.broadcast_arrays(*parts), axis=-1)
+    if noise is not None:
+        noise = np.array(noise, dtype=np.float64, copy=True)
+        noise[..., FLAG_INDEX] = 0.0
+        z = z + noise
+    return z
+
+
+def follower_observation(
+    follower_state: np.ndarray,
+    leader_state: np.ndarray,
+    obstacle_range: np.ndarray,
+    obstacle_bearing: np.ndarray,
+    profile: str,
+    noise: np.ndarray | None = None,
+) -> np.ndarray:
+    """z_F from a follower's state (..., 4), the leader's true state (..., 4) broadcast against
+    it, and the follower's own nearest-obstacle reading; `noise` is added to every component."""
+    f = np.asarray(follower_state, dtype=np.float64)
+    lead = np.asarray(leader_state, dtype=np.float64)
+    parts = [f[..., 0], f[..., 1], f[..., 2], f[..., 3], lead[..., 0], lead[..., 1], lead[..., 2]]
+    if check_profile(profile) == "extended":
+        parts += [np.asarray(obstacle_range, dtype=np.float64), np.asarray(obstacle_bearing, dtype=np.float64)]
+    z = np.stack(np.broadcast_arrays(*parts), axis=-1)
+    return z if noise is None else z + noise
+
+
+# ---------------------------------------------------------------------------------------------
+# OBSTACLE_DISTANCE as a real proximity sensor fills it, and the reading the agent recovers.
+# ---------------------------------------------------------------------------------------------
+OBSTACLE_SECTORS: Final[int] = 72  # MAVLink OBSTACLE_DISTANCE holds 72 uint16 distances
+SECTOR_WIDTH_DEG: Final[float] = 5.0
+MAV_DISTANCE_NONE: Final[int] = 65535  # "unknown / no sensor" in a sector (MAVLink spec)
+SENSOR_MIN_CM: Final[int] = 20
+SENSOR_MAX_CM: Final[int] = int(SENSOR_RANGE * 100)
+
+
+def obstacle_distance_sectors(state: np.ndarray, obstacles: np.ndarray) -> np.ndarray:
+    """72 sector distances (cm, uint16) for one vehicle, body frame (sector 0 straight ahead,
+    clockwise, as MAV_FRAME_BODY_FRD with angle_offset 0). Sectors with nothing in range read
+    SENSOR_MAX_CM + 1 ("no obstacle"), as ArduPilot and PX4 expect."""
+    out = np.full(OBSTACLE_SECTORS, SENSOR_MAX_CM + 1, dtype=np.uint16)
+    obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 2)
+    if obstacles.size == 0:
+        return out
+    rel = obstacles - np.asarray(state[:2], dtype=np.float64)
+    dist = np.linalg.norm(rel, axis=-1)
+    bearing_ccw = wrap_angle(np.arctan2(rel[:, 1], rel[:, 0]) - state[3])
+    sector = np.mod(np.round(np.degrees(-bearing_ccw) / SECTOR_WIDTH_DEG).astype(int), OBSTACLE_SECTORS)
+    cm = np.clip(np.round(dist * 100.0), SENSOR_MIN_CM, SENSOR_MAX_CM)
+    for s, c, d in zip(sector, cm, dist):
+        if d < SENSOR_RANGE:
+            out[s] = min(int(out[s]), int(c))
+    return out
+
+
+def reading_from_sectors(distances_cm) -> tuple[float, float]:
+    """(range m, bearing rad CCW from heading) of the nearest return in an OBSTACLE_DISTANCE
+    sector array; nothing in range gives (SENSOR_RANGE, 0)."""
+    d = np.asarray(distances_cm, dtype=np.int64)
+    valid = (d >= SENSOR_MIN_CM) & (d <= SENSOR_MAX_CM)
+    if not valid.any():
+        return SENSOR_RANGE, 0.0
+    k = int(np.argmin(np.where(valid, d, np.iinfo(np.int64).max)))
+    rng = d[k] / 100.0
+    if rng >= SENSOR_RANGE:
+        return SENSOR_RANGE, 0.0
+    return float(rng), float(wrap_angle(-np.radians(k * SECTOR_WIDTH_DEG)))
