@@ -213,39 +213,51 @@ def obs_dim(profile: str) -> int:
     return 7 + (2 if check_profile(profile) == "extended" else 0)
 
 
-def nearest_obstacle(pos: np.ndarray, obstacles: np.ndarray, obstacle_mask: np.ndarray | None = None):
-    """Distance to and index of the nearest obstacle centre.
+def obstacle_geometry(state: np.ndarray, obstacles: np.ndarray, obstacle_mask: np.ndarray | None = None):
+    """Distance to the nearest obstacle centre and its bearing from the vehicle heading (CCW).
 
-    pos (..., 2) and obstacles (..., O, 2) broadcast over their leading dimensions (insert an
-    axis for several vehicles: pos (E, V, 2) with obstacles[:, None] (E, 1, O, 2)); mask (..., O).
-    Returns (dist (...), idx (...)); with no valid obstacle the distance is +inf."""
-    pos = np.asarray(pos, dtype=np.float64)
+    state (..., 4) and obstacles (..., O, 2) broadcast over their leading dimensions (insert an
+    axis for several vehicles: state (E, V, 4) with obstacles[:, None] (E, 1, O, 2)); mask (..., O).
+    With no valid obstacle the distance is +inf and the bearing 0."""
+    state = np.asarray(state, dtype=np.float64)
     obstacles = np.asarray(obstacles, dtype=np.float64)
-    d = np.linalg.norm(pos[..., None, :] - obstacles, axis=-1)
+    dx = obstacles[..., 0] - state[..., 0, None]
+    dy = obstacles[..., 1] - state[..., 1, None]
+    d = np.hypot(dx, dy)
     if obstacle_mask is not None:
         d = np.where(np.asarray(obstacle_mask, dtype=bool), d, np.inf)
     if d.shape[-1] == 0:
         shape = d.shape[:-1]
-        return np.full(shape, np.inf), np.zeros(shape, dtype=np.int64)
-    idx = np.argmin(d, axis=-1)
-    return np.take_along_axis(d, idx[..., None], axis=-1)[..., 0], idx
+        return np.full(shape, np.inf), np.zeros(shape)
+    idx = np.argmin(d, axis=-1)[..., None]
+    dist = np.take_along_axis(d, idx, axis=-1)[..., 0]
+    bx = np.take_along_axis(np.broadcast_to(dx, d.shape), idx, axis=-1)[..., 0]
+    by = np.take_along_axis(np.broadcast_to(dy, d.shape), idx, axis=-1)[..., 0]
+    bearing = np.where(np.isfinite(dist), wrap_angle(np.arctan2(by, bx) - state[..., 3]), 0.0)
+    return dist, bearing
+
+
+def nearest_obstacle_distance(pos: np.ndarray, obstacles: np.ndarray, obstacle_mask: np.ndarray | None = None) -> np.ndarray:
+    """Distance from positions (..., 2) to the nearest obstacle centre (shapes as obstacle_geometry)."""
+    pos = np.asarray(pos, dtype=np.float64)
+    obstacles = np.asarray(obstacles, dtype=np.float64)
+    d = np.hypot(obstacles[..., 0] - pos[..., 0, None], obstacles[..., 1] - pos[..., 1, None])
+    if obstacle_mask is not None:
+        d = np.where(np.asarray(obstacle_mask, dtype=bool), d, np.inf)
+    return np.full(d.shape[:-1], np.inf) if d.shape[-1] == 0 else d.min(axis=-1)
+
+
+def sensor_reading(dist: np.ndarray, bearing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What the proximity sensor of range SENSOR_RANGE reports for a true (dist, bearing):
+    nothing within range reads (SENSOR_RANGE, 0)."""
+    seen = np.asarray(dist) < SENSOR_RANGE
+    return np.where(seen, dist, SENSOR_RANGE), np.where(seen, bearing, 0.0)
 
 
 def proximity_reading(state: np.ndarray, obstacles: np.ndarray, obstacle_mask: np.ndarray | None = None):
-    """What the `extended` profile's proximity sensor reports: (range, bearing) of the nearest
-    obstacle centre, bearing relative to the vehicle heading, CCW positive. Nothing within
-    SENSOR_RANGE reads (SENSOR_RANGE, 0). Shapes as nearest_obstacle, state (..., 4)."""
-    state = np.asarray(state, dtype=np.float64)
-    obstacles = np.asarray(obstacles, dtype=np.float64)
-    dist, idx = nearest_obstacle(state[..., :2], obstacles, obstacle_mask)
-    if obstacles.shape[-2] == 0:
-        return np.full(dist.shape, SENSOR_RANGE), np.zeros(dist.shape)
-    obs_b = np.broadcast_to(obstacles, dist.shape + obstacles.shape[-2:])
-    nearest = np.take_along_axis(obs_b, idx[..., None, None], axis=-2)[..., 0, :]
-    rel = nearest - state[..., :2]
-    bearing = wrap_angle(np.arctan2(rel[..., 1], rel[..., 0]) - state[..., 3])
-    seen = dist < SENSOR_RANGE
-    return np.where(seen, dist, SENSOR_RANGE), np.where(seen, bearing, 0.0)
+    """The `extended` profile's proximity sensor: (range, bearing CCW from heading) of the
+    nearest obstacle centre, (SENSOR_RANGE, 0) when none is in range. Shapes as obstacle_geometry."""
+    return sensor_reading(*obstacle_geometry(state, obstacles, obstacle_mask))
 
 
 def leader_observation(

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.contract import AIRSPACE_X, AIRSPACE_Y, COLLISION_RADIUS, FORMATION_RADIUS, GOAL_RADIUS, nearest_obstacle
+from sim.contract import AIRSPACE_X, AIRSPACE_Y, COLLISION_RADIUS, FORMATION_RADIUS, GOAL_RADIUS, nearest_obstacle_distance
 
 # Episode outcome codes, shared by env infos, emulator logs and metrics.
 RUNNING, SUCCESS, LEADER_COLLISION, FOLLOWER_COLLISION, LEADER_GEOFENCE, FOLLOWER_GEOFENCE, TRUNCATED = range(7)
@@ -49,16 +49,21 @@ def step_events(
     goal: np.ndarray,
     obstacles: np.ndarray,
     obstacle_mask: np.ndarray,
+    d_obs: np.ndarray | None = None,
 ) -> StepEvents:
     """Evaluate a state: leader (..., 4), followers (..., F, 4), goal (..., 2), obstacles (..., O, 2).
 
     A collision or breach outranks reaching the goal on the same step (success needs no collision);
-    among failures the leader's are reported first."""
+    among failures the leader's are reported first. `d_obs` (..., 1 + F), each vehicle's distance
+    to its nearest obstacle centre, may be passed when the caller has it already."""
     fm = np.asarray(follower_mask, dtype=bool)
-    d_goal = np.linalg.norm(leader[..., :2] - goal, axis=-1)
-    d_obs_l, _ = nearest_obstacle(leader[..., :2], obstacles, obstacle_mask)
-    d_obs_f, _ = nearest_obstacle(followers[..., :2], obstacles[..., None, :, :], np.asarray(obstacle_mask)[..., None, :])
-    d_lead = np.linalg.norm(followers[..., :2] - leader[..., None, :2], axis=-1)
+    d_goal = np.hypot(leader[..., 0] - goal[..., 0], leader[..., 1] - goal[..., 1])
+    if d_obs is None:
+        d_obs_l = nearest_obstacle_distance(leader[..., :2], obstacles, obstacle_mask)
+        d_obs_f = nearest_obstacle_distance(followers[..., :2], obstacles[..., None, :, :], np.asarray(obstacle_mask)[..., None, :])
+    else:
+        d_obs_l, d_obs_f = d_obs[..., 0], d_obs[..., 1:]
+    d_lead = np.hypot(followers[..., 0] - leader[..., None, 0], followers[..., 1] - leader[..., None, 1])
     l_col = d_obs_l < COLLISION_RADIUS
     f_col = (d_obs_f < COLLISION_RADIUS) & fm
     l_out = outside_airspace(leader[..., :2])

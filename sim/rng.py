@@ -28,22 +28,27 @@ def hash_u64(*parts) -> np.ndarray:
     return np.asarray(h, dtype=np.uint64)
 
 
+def _stream(seed, counter, n: int) -> np.ndarray:
+    """n well-mixed uint64 words per (seed, counter): one key hash, then one mix per word."""
+    key = hash_u64(np.asarray(seed, dtype=np.uint64), np.asarray(counter, dtype=np.uint64))[..., None]
+    with np.errstate(over="ignore"):
+        return _mix(key + np.arange(1, n + 1, dtype=np.uint64) * _GOLDEN)
+
+
 def uniform(seed, counter, n: int) -> np.ndarray:
-    """U[0, 1) draws of shape seed.shape + (n,), keyed by (seed, counter, index)."""
-    seed = np.asarray(seed, dtype=np.uint64)[..., None]
-    counter = np.asarray(counter, dtype=np.uint64)[..., None]
-    h = hash_u64(seed, counter, np.arange(n, dtype=np.uint64))
-    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
+    """U[0, 1) draws (53-bit) of shape seed.shape + (n,), keyed by (seed, counter, index)."""
+    return (_stream(seed, counter, n) >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 
 def normal(seed, counter, n: int) -> np.ndarray:
-    """Standard normal draws (Box-Muller) of shape seed.shape + (n,)."""
+    """Standard normal draws (Box-Muller on two 32-bit uniforms per word), shape seed.shape + (n,)."""
     m = (n + 1) // 2
-    u = uniform(seed, counter, 2 * m)
-    u1 = 1.0 - u[..., :m]  # (0, 1], keeps log finite
-    r = np.sqrt(-2.0 * np.log(u1))
-    t = 2.0 * np.pi * u[..., m:]
-    return np.concatenate([r * np.cos(t), r * np.sin(t)], axis=-1)[..., :n]
+    w = _stream(seed, counter, m)
+    # float32 transcendentals are twice as fast and ample for sensor noise
+    u1 = ((w >> np.uint64(40)).astype(np.float32) + np.float32(1.0)) * np.float32(1.0 / (1 << 24))  # (0, 1]
+    u2 = (w & np.uint64(0xFFFFFF)).astype(np.float32) * np.float32(2.0 * np.pi / (1 << 24))
+    r = np.sqrt(np.float32(-2.0) * np.log(u1))
+    return np.concatenate([r * np.cos(u2), r * np.sin(u2)], axis=-1)[..., :n].astype(np.float64)
 
 
 def derive_seed(seed, *parts) -> np.ndarray:

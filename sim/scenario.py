@@ -13,7 +13,7 @@ from sim import rng
 from sim.contract import AIRSPACE_X, AIRSPACE_Y, DT
 from sim.worlds import WorldConfig
 
-_CANDIDATES = 64  # rejection-sampling candidates per placed object; a miss falls back (see below)
+_CANDIDATES = 16  # rejection-sampling candidates per placed object; all 16 missing is < 1e-8 likely, then the first is clipped
 # Stream ids keep each kind of draw independent of the others.
 _S_LEADER, _S_GOAL, _S_FOLLOWER, _S_OBSTACLE = 1, 2, 3, 4
 
