@@ -58,10 +58,20 @@ def limits_for(role: int | str) -> RoleLimits:
 
 def limit_arrays(roles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per-vehicle (v_min, v_max, u_max, omega_max) arrays for an integer role array."""
-    roles = np.asarray(roles)
-    is_leader = roles == LEADER
-    pick = lambda name: np.where(is_leader, getattr(LEADER_LIMITS, name), getattr(FOLLOWER_LIMITS, name))
-    return pick("v_min"), pick("v_max"), pick("u_max"), pick("omega_max")
+    table = role_table(roles)
+    return table[..., 0], table[..., 1], table[..., 2], table[..., 3]
+
+
+_LEADER_ROW = np.array([LEADER_LIMITS.v_min, LEADER_LIMITS.v_max, LEADER_LIMITS.u_max, LEADER_LIMITS.omega_max])
+_FOLLOWER_ROW = np.array([FOLLOWER_LIMITS.v_min, FOLLOWER_LIMITS.v_max, FOLLOWER_LIMITS.u_max, FOLLOWER_LIMITS.omega_max])
+
+
+def role_table(roles: np.ndarray) -> np.ndarray:
+    """(*roles.shape, 4) rows [v_min, v_max, u_max, omega_max] per vehicle.
+
+    Built at the roles' own shape (not the batch's) and left to broadcast, so the batched step pays
+    for one tiny lookup instead of four batch-sized selects."""
+    return np.where((np.asarray(roles) == LEADER)[..., None], _LEADER_ROW, _FOLLOWER_ROW)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -69,17 +79,21 @@ def limit_arrays(roles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
 # ---------------------------------------------------------------------------------------------
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     """Wrap to (-pi, pi]."""
-    w = np.pi - np.mod(np.pi - np.asarray(a, dtype=np.float64), 2.0 * np.pi)
+    w = _wrap(np.asarray(a, dtype=np.float64))
     return float(w) if np.ndim(w) == 0 else w
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return np.pi - np.mod(np.pi - a, 2.0 * np.pi)
 
 
 def scale_action(a: np.ndarray, roles: np.ndarray) -> np.ndarray:
     """Map normalised actions a in [-1, 1]^2 to physical [u m/s^2, omega rad/s] per role.
 
     a has shape (..., 2) and roles broadcasts against a[..., 0]."""
-    a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
-    _, _, u_max, om_max = limit_arrays(np.broadcast_to(roles, a.shape[:-1]))
-    return np.stack([a[..., 0] * u_max, a[..., 1] * om_max], axis=-1)
+    a = np.asarray(a, dtype=np.float64)
+    a = np.minimum(np.maximum(a, -1.0), 1.0)  # np.clip's semantics without its Python overhead
+    return a * role_table(roles)[..., 2:4]
 
 
 def unscale_action(phys: np.ndarray, roles: np.ndarray) -> np.ndarray:
@@ -105,16 +119,17 @@ def step_dynamics(
     """
     state = np.asarray(state, dtype=np.float64)
     control = np.asarray(control, dtype=np.float64)
-    v_min, v_max, u_max, om_max = limit_arrays(np.broadcast_to(roles, state.shape[:-1]))
-    u = np.clip(control[..., 0], -u_max, u_max)
-    om = np.clip(control[..., 1], -om_max, om_max)
+    table = role_table(roles)  # broadcasts against the batch; no batch-sized limit arrays
+    u_max, om_max = table[..., 2], table[..., 3]
+    u = np.minimum(np.maximum(control[..., 0], -u_max), u_max)
+    om = np.minimum(np.maximum(control[..., 1], -om_max), om_max)
     x, y, v, psi = state[..., 0], state[..., 1], state[..., 2], state[..., 3]
-    lo = v_min if enforce_min_speed else 0.0
-    out = np.empty_like(state)
+    lo = table[..., 0] if enforce_min_speed else 0.0
+    out = np.empty(np.broadcast_shapes(state.shape, control.shape[:-1] + (4,), table.shape[:-1] + (4,)))
     out[..., 0] = x + v * dt * np.cos(psi)
     out[..., 1] = y + v * dt * np.sin(psi)
-    out[..., 2] = np.clip(v + u * dt, lo, v_max)
-    out[..., 3] = wrap_angle(psi + om * dt)
+    out[..., 2] = np.minimum(np.maximum(v + u * dt, lo), table[..., 1])
+    out[..., 3] = _wrap(psi + om * dt)
     return out
 
 
@@ -244,7 +259,21 @@ def nearest_obstacle_distance(pos: np.ndarray, obstacles: np.ndarray, obstacle_m
     d = np.hypot(obstacles[..., 0] - pos[..., 0, None], obstacles[..., 1] - pos[..., 1, None])
     if obstacle_mask is not None:
         d = np.where(np.asarray(obstacle_mask, dtype=bool), d, np.inf)
-    return np.full(d.shape[:-1], np.inf) if d.shape[-1] == 0 else d.min(axis=-1)
+    return np.full(d.shape[:-1], np.inf) if d.shape[-1] == 0 else min_last_axis(d)
+
+
+def min_last_axis(d: np.ndarray) -> np.ndarray:
+    """d.min(axis=-1), computed column by column when the axis is short.
+
+    numpy's reduction over a short trailing axis is several times slower than a few elementwise
+    minimums (a handful of obstacles, vehicle pairs); the result is the same, min is exact."""
+    n = d.shape[-1]
+    if n == 0 or n > 16:
+        return d.min(axis=-1)
+    out = d[..., 0]
+    for k in range(1, n):
+        out = np.minimum(out, d[..., k])
+    return out if n > 1 else out.copy()
 
 
 def sensor_reading(dist: np.ndarray, bearing: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -273,16 +302,25 @@ def leader_observation(
     The flag is 1 when the nearest obstacle centre is within OBSTACLE_WARN_RADIUS and carries no
     noise; `noise` (..., obs_dim) is added to every other component."""
     s = np.asarray(leader_state, dtype=np.float64)
+    g = np.asarray(goal, dtype=np.float64)
     rng = np.asarray(obstacle_range, dtype=np.float64)
-    flag = (rng < OBSTACLE_WARN_RADIUS).astype(np.float64)
-    parts = [s[..., 0], s[..., 1], s[..., 2], s[..., 3], np.asarray(goal)[..., 0], np.asarray(goal)[..., 1], flag]
-    if check_profile(profile) == "extended":
-        parts += [rng, np.asarray(obstacle_bearing, dtype=np.float64)]
-    z = np.stack(np.broadcast_arrays(*parts), axis=-1)
+    extended = check_profile(profile) == "extended"
+    brg = np.asarray(obstacle_bearing, dtype=np.float64) if extended else None
+    shape = np.broadcast_shapes(s.shape[:-1], g.shape[:-1], rng.shape, *(() if brg is None else (brg.shape,)))
+    # filled column by column: a batch-sized stack of broadcast parts costs several times more
+    z = np.empty(shape + (obs_dim(profile),))
+    z[..., 0:4] = s[..., 0:4]
+    z[..., 4:6] = g[..., 0:2]
+    z[..., FLAG_INDEX] = rng < OBSTACLE_WARN_RADIUS
+    if extended:
+        z[..., 7] = rng
+        z[..., 8] = brg
     if noise is not None:
-        noise = np.array(noise, dtype=np.float64, copy=True)
-        noise[..., FLAG_INDEX] = 0.0
-        z = z + noise
+        noise = np.asarray(noise, dtype=np.float64)
+        if noise.shape != z.shape:
+            z = np.broadcast_to(z, np.broadcast_shapes(z.shape, noise.shape)).copy()
+        z[..., :FLAG_INDEX] += noise[..., :FLAG_INDEX]  # the flag carries no noise
+        z[..., FLAG_INDEX + 1:] += noise[..., FLAG_INDEX + 1:]
     return z
 
 
@@ -298,10 +336,18 @@ def follower_observation(
     it, and the follower's own nearest-obstacle reading; `noise` is added to every component."""
     f = np.asarray(follower_state, dtype=np.float64)
     lead = np.asarray(leader_state, dtype=np.float64)
-    parts = [f[..., 0], f[..., 1], f[..., 2], f[..., 3], lead[..., 0], lead[..., 1], lead[..., 2]]
-    if check_profile(profile) == "extended":
-        parts += [np.asarray(obstacle_range, dtype=np.float64), np.asarray(obstacle_bearing, dtype=np.float64)]
-    z = np.stack(np.broadcast_arrays(*parts), axis=-1)
+    extended = check_profile(profile) == "extended"
+    shape = np.broadcast_shapes(f.shape[:-1], lead.shape[:-1])
+    if extended:
+        rng = np.asarray(obstacle_range, dtype=np.float64)
+        brg = np.asarray(obstacle_bearing, dtype=np.float64)
+        shape = np.broadcast_shapes(shape, rng.shape, brg.shape)
+    z = np.empty(shape + (obs_dim(profile),))
+    z[..., 0:4] = f[..., 0:4]
+    z[..., 4:7] = lead[..., 0:3]
+    if extended:
+        z[..., 7] = rng
+        z[..., 8] = brg
     return z if noise is None else z + noise
 
 

@@ -3,7 +3,9 @@
 No Python loop over vehicles or episodes in `step`; follower and obstacle counts are padded to
 the world's maxima with masks; every episode draws its spawn and noise from its own seed, so a
 batch is exactly E single episodes side by side. Finished episodes auto-reset (same-step: the
-returned observation is the new episode's first, the last one is in `info["final_obs_*"]`)."""
+returned observation is the new episode's first, the last one is in `info["final_obs_*"]`).
+Resets are prepared ahead: each slot's next episode (spawn and first observation) is drawn in one
+batched call for many slots, which is what keeps small-E throughput up; results are unchanged."""
 
 from __future__ import annotations
 
@@ -13,10 +15,13 @@ from typing import Any
 import numpy as np
 
 from sim import rng
-from sim.contract import FOLLOWER, LEADER, follower_observation, leader_observation, obstacle_geometry, scale_action, sensor_reading, step_dynamics
+from sim.contract import (
+    FOLLOWER, LEADER, follower_observation, leader_observation, min_last_axis, nearest_obstacle_distance, obstacle_geometry, scale_action,
+    sensor_reading, step_dynamics,
+)
 from sim.events import RUNNING, TRUNCATED, step_events
 from sim.rewards import follower_reward, leader_reward
-from sim.scenario import move_obstacles, spawn
+from sim.scenario import Scenario, move_obstacles, spawn
 from sim.worlds import WorldConfig, load_world
 
 _NOISE_STREAM = 7  # rng stream id of observation noise (spawns use others, see sim.scenario)
@@ -61,6 +66,15 @@ class BatchedSwarmEnv:
         self._acc: dict[str, np.ndarray] = {}
         self._pairs = np.triu_indices(1 + F, k=1)  # vehicle pairs for the minimum separation
         self._vehicle_mask = np.ones((E, 1 + F), bool)
+        # Each slot's next episode, drawn ahead (see _start); valid where _next_ok.
+        # Masks change only when episodes start; cache what the step would otherwise rebuild.
+        self._pair_ok = np.zeros((E, len(self._pairs[0])), bool)
+        self._all_followers = self._all_obstacles = False
+        self._next_ok = np.zeros(E, bool)
+        self._next_index = np.zeros(E, np.uint64)
+        self._next: dict[str, np.ndarray] = {}
+        self._first_obs_leader = np.zeros((E, self.obs_dim))
+        self._first_obs_followers = np.zeros((E, F, self.obs_dim))
 
     # -- episodes ---------------------------------------------------------------------------
     def reset(self, seed: int | None = None, seeds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -75,21 +89,52 @@ class BatchedSwarmEnv:
             raise ValueError(f"seeds must have shape ({self.num_envs},), got {seeds.shape}")
         self.slot_seed = seeds.copy()
         self.episode_index = np.zeros(self.num_envs, np.uint64)
-        self._start(np.ones(self.num_envs, bool))
+        self._next_ok[:] = False
+        self._start(np.ones(self.num_envs, bool), prepare_next=False)
         return self._observe()
 
-    def _start(self, which: np.ndarray) -> None:
-        """(Re)spawn the selected slots with the seed of their current episode index."""
+    _EPISODE_KEYS = ("leader", "followers", "follower_mask", "goal", "obstacles", "obstacle_vel", "obstacle_mask", "episode_seed")
+
+    def _draw(self, slots: np.ndarray, episode_index: np.ndarray) -> dict[str, np.ndarray]:
+        """Spawn, episode seed and first observation of the given (slot, episode index) pairs."""
+        seeds = rng.derive_seed(self.slot_seed[slots], episode_index)
+        sc = spawn(self.world, seeds)
+        ep = {k: getattr(sc, k) for k in Scenario.__dataclass_fields__} | {"episode_seed": seeds}
+        ep["first_obs_leader"], ep["first_obs_followers"], _ = self._observe_arrays(
+            ep["leader"], ep["followers"], ep["follower_mask"], ep["goal"], ep["obstacles"], ep["obstacle_mask"],
+            seeds, np.zeros(len(seeds), np.int64))
+        return ep
+
+    def _start(self, which: np.ndarray, prepare_next: bool = True) -> None:
+        """(Re)spawn the selected slots with the seed of their current episode index.
+
+        A spawn call costs far more in fixed numpy overhead than per episode, and under auto-reset
+        a few slots finish on most steps. So a slot whose next episode was drawn ahead takes it,
+        and when some finishing slot has none ready, one call draws its episode together with the
+        next episode of every slot that lacks one. Episodes are pure functions of (slot seed,
+        episode index), so drawing early changes nothing."""
         idx = np.flatnonzero(which)
         if idx.size == 0:
             return
-        self.episode_seed[idx] = rng.derive_seed(self.slot_seed[idx], self.episode_index[idx])
-        sc = spawn(self.world, self.episode_seed[idx])
-        self.leader[idx], self.followers[idx], self.follower_mask[idx] = sc.leader, sc.followers, sc.follower_mask
-        self.goal[idx], self.obstacles[idx] = sc.goal, sc.obstacles
-        self.obstacle_vel[idx], self.obstacle_mask[idx] = sc.obstacle_vel, sc.obstacle_mask
+        ready = self._next_ok[idx] & (self._next_index[idx] == self.episode_index[idx])
+        take, late = idx[ready], idx[~ready]
+        self._next_ok[take] = False
+        if take.size:
+            self._install(take, {k: v[take] for k, v in self._next.items()})
+        if late.size:
+            ahead = np.flatnonzero(~self._next_ok) if prepare_next else np.zeros(0, np.int64)
+            slots = np.concatenate([late, ahead])
+            index = np.concatenate([self.episode_index[late], self.episode_index[ahead] + np.uint64(1)])
+            ep = self._draw(slots, index)
+            self._install(late, {k: v[:late.size] for k, v in ep.items()})
+            if ahead.size:
+                if not self._next:
+                    self._next = {k: np.zeros((self.num_envs,) + v.shape[1:], v.dtype) for k, v in ep.items()}
+                for k, v in ep.items():
+                    self._next[k][ahead] = v[late.size:]
+                self._next_ok[ahead] = True
+                self._next_index[ahead] = index[late.size:]
         self.t[idx] = 0
-        self._vehicle_mask[idx, 1:] = sc.follower_mask
         E, F = self.num_envs, self.max_followers
         if not self._acc:
             self._acc = {"return_leader": np.zeros(E), "return_followers": np.zeros((E, F)),
@@ -98,28 +143,54 @@ class BatchedSwarmEnv:
         for k, v in self._acc.items():
             v[idx] = np.inf if k == "min_separation" else 0.0
 
+    def _install(self, idx: np.ndarray, ep: dict[str, np.ndarray]) -> None:
+        """Make the drawn episodes `ep` the current ones of slots idx."""
+        self.leader[idx], self.followers[idx], self.follower_mask[idx] = ep["leader"], ep["followers"], ep["follower_mask"]
+        self.goal[idx], self.obstacles[idx] = ep["goal"], ep["obstacles"]
+        self.obstacle_vel[idx], self.obstacle_mask[idx] = ep["obstacle_vel"], ep["obstacle_mask"]
+        self.episode_seed[idx] = ep["episode_seed"]
+        self._vehicle_mask[idx, 1:] = ep["follower_mask"]
+        self._first_obs_leader[idx] = ep["first_obs_leader"]
+        self._first_obs_followers[idx] = ep["first_obs_followers"]
+        i, j = self._pairs
+        self._pair_ok[idx] = self._vehicle_mask[idx][:, i] & self._vehicle_mask[idx][:, j]
+        self._all_followers = bool(self.follower_mask.all())
+        self._all_obstacles = bool(self.obstacle_mask.all())
+
     # -- observations -----------------------------------------------------------------------
-    def _geometry(self, idx: np.ndarray | slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+    def _geometry(self, idx: np.ndarray | slice = slice(None)) -> tuple[np.ndarray, np.ndarray | float]:
         """True (distance, bearing) of every vehicle's nearest obstacle, (n, 1 + F) each."""
-        both = np.concatenate([self.leader[idx, None], self.followers[idx]], axis=1)
-        return obstacle_geometry(both, self.obstacles[idx, None], self.obstacle_mask[idx, None])
+        mask = self.obstacle_mask if isinstance(idx, slice) and idx == slice(None) else self.obstacle_mask[idx]
+        return self._geometry_arrays(self.leader[idx], self.followers[idx], self.obstacles[idx], mask)
+
+    def _geometry_arrays(self, leader, followers, obstacles, obstacle_mask) -> tuple[np.ndarray, np.ndarray | float]:
+        both = np.concatenate([leader[:, None], followers], axis=1)
+        if self._all_obstacles and obstacle_mask is self.obstacle_mask:
+            obstacle_mask = None  # every obstacle active: masking would change nothing
+        mask = None if obstacle_mask is None else obstacle_mask[:, None]
+        if self.world.observation_profile == "extended":
+            return obstacle_geometry(both, obstacles[:, None], mask)
+        # the paper profile never reads the bearing: skip the argmin and gathers (same distances)
+        return nearest_obstacle_distance(both[..., :2], obstacles[:, None], mask), 0.0
 
     def _observe(self, geometry: tuple[np.ndarray, np.ndarray] | None = None, idx: np.ndarray | slice = slice(None)):
         """(z_L, z_F, follower_mask) of the selected slots, from their true state plus noise."""
-        dist, bearing = self._geometry(idx) if geometry is None else geometry
+        return self._observe_arrays(self.leader[idx], self.followers[idx], self.follower_mask[idx], self.goal[idx],
+                                    self.obstacles[idx], self.obstacle_mask[idx], self.episode_seed[idx], self.t[idx], geometry)
+
+    def _observe_arrays(self, lead, followers, fm, goal, obstacles, obstacle_mask, episode_seed, t, geometry=None):
+        dist, bearing = self._geometry_arrays(lead, followers, obstacles, obstacle_mask) if geometry is None else geometry
         rng_all, brg_all = sensor_reading(dist, bearing)
         F, D = self.max_followers, self.obs_dim
         prof = self.world.observation_profile
         noise = None
         if self.world.noise_std > 0:
-            t = self.t[idx].astype(np.uint64)
-            noise = rng.normal(self.episode_seed[idx], t * np.uint64(16) + np.uint64(_NOISE_STREAM), (1 + F) * D)
-            noise = noise.reshape(-1, 1 + F, D) * self.world.noise_std
-        lead = self.leader[idx]
-        z_l = leader_observation(lead, self.goal[idx], rng_all[:, 0], brg_all[:, 0], prof, None if noise is None else noise[:, 0])
-        z_f = follower_observation(self.followers[idx], lead[:, None], rng_all[:, 1:], brg_all[:, 1:], prof,
+            counter = t.astype(np.uint64) * np.uint64(16) + np.uint64(_NOISE_STREAM)
+            noise = rng.normal(episode_seed, counter, (1 + F) * D).reshape(-1, 1 + F, D) * self.world.noise_std
+        brg_l, brg_f = (brg_all[:, 0], brg_all[:, 1:]) if np.ndim(brg_all) else (brg_all, brg_all)
+        z_l = leader_observation(lead, goal, rng_all[:, 0], brg_l, prof, None if noise is None else noise[:, 0])
+        z_f = follower_observation(followers, lead[:, None], rng_all[:, 1:], brg_f, prof,
                                    None if noise is None else noise[:, 1:])
-        fm = self.follower_mask[idx]
         z_f *= fm[..., None]
         return z_l, z_f, fm.copy()
 
@@ -133,7 +204,8 @@ class BatchedSwarmEnv:
             raise ValueError("actions contain NaN or inf")
         both = np.concatenate([self.leader[:, None], self.followers], axis=1)
         new = step_dynamics(both, scale_action(actions, self.roles), self.roles)
-        new[:, 1:] = np.where(self.follower_mask[..., None], new[:, 1:], self.followers)  # padding never moves
+        if not self._all_followers:
+            new[:, 1:] = np.where(self.follower_mask[..., None], new[:, 1:], self.followers)  # padding never moves
         self._acc["path_length"] += np.hypot(new[:, 0, 0] - both[:, 0, 0], new[:, 0, 1] - both[:, 0, 1])
         self.leader, self.followers = new[:, 0], new[:, 1:]
         self.obstacles, self.obstacle_vel = move_obstacles(self.world, self.obstacles, self.obstacle_vel)
@@ -154,9 +226,11 @@ class BatchedSwarmEnv:
         acc["formation_steps"] += all_in
         acc["follower_formation_steps"] += ev.in_formation & self.follower_mask
         i, j = self._pairs
-        d = np.hypot(new[:, i, 0] - new[:, j, 0], new[:, i, 1] - new[:, j, 1])
-        pair_ok = self._vehicle_mask[:, i] & self._vehicle_mask[:, j]
-        acc["min_separation"] = np.minimum(acc["min_separation"], np.where(pair_ok, d, np.inf).min(axis=1))
+        px, py = new[..., 0], new[..., 1]
+        d = np.hypot(px[:, i] - px[:, j], py[:, i] - py[:, j])
+        if not self._all_followers:
+            d = np.where(self._pair_ok, d, np.inf)
+        acc["min_separation"] = np.minimum(acc["min_separation"], min_last_axis(d))
 
         final_l, final_f, _ = self._observe(geometry)
         done = terminated | truncated
@@ -183,7 +257,7 @@ class BatchedSwarmEnv:
             self._start(done)
             idx = np.flatnonzero(done)
             z_l, z_f, fm = z_l.copy(), z_f.copy(), self.follower_mask.copy()
-            z_l[idx], z_f[idx], _ = self._observe(idx=idx)
+            z_l[idx], z_f[idx] = self._first_obs_leader[idx], self._first_obs_followers[idx]
         return StepResult(z_l, z_f, fm, r_l, r_f, terminated, truncated, info)
 
     # -- ground truth -----------------------------------------------------------------------
