@@ -77,10 +77,12 @@ class BatchedSwarmEnv:
         self._first_obs_followers = np.zeros((E, F, self.obs_dim))
 
     # -- episodes ---------------------------------------------------------------------------
-    def reset(self, seed: int | None = None, seeds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def reset(self, seed: int | None = None, seeds: np.ndarray | None = None,
+              episode_index: int | np.ndarray = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Start every slot anew. `seeds` gives each slot its seed; an int `seed` derives them.
 
-        Returns (obs_leader, obs_followers, follower_mask)."""
+        `episode_index` (default 0) starts each slot at that episode of its seed: episode k is
+        the one the slot's k-th auto-reset would start. Returns (obs_leader, obs_followers, follower_mask)."""
         if seeds is None:
             base = np.random.SeedSequence().entropy % (1 << 63) if seed is None else seed
             seeds = rng.derive_seed(np.uint64(base), np.arange(self.num_envs, dtype=np.uint64))
@@ -88,7 +90,7 @@ class BatchedSwarmEnv:
         if seeds.shape != (self.num_envs,):
             raise ValueError(f"seeds must have shape ({self.num_envs},), got {seeds.shape}")
         self.slot_seed = seeds.copy()
-        self.episode_index = np.zeros(self.num_envs, np.uint64)
+        self.episode_index = np.zeros(self.num_envs, np.uint64) + np.asarray(episode_index, dtype=np.uint64)
         self._next_ok[:] = False
         self._start(np.ones(self.num_envs, bool), prepare_next=False)
         return self._observe()
@@ -253,6 +255,9 @@ class BatchedSwarmEnv:
             }
         z_l, z_f, fm = final_l, final_f, self.follower_mask.copy()
         if self.autoreset and done.any():
+            # the reset below overwrites the finished episodes' last state: keep it for recorders
+            info["final_state"] = {"leader": self.leader.copy(), "followers": self.followers.copy(),
+                                   "obstacles": self.obstacles.copy(), "t": self.t.copy()}
             self.episode_index[done] += np.uint64(1)
             self._start(done)
             idx = np.flatnonzero(done)
