@@ -271,3 +271,18 @@ class BatchedSwarmEnv:
         return {"leader": self.leader.copy(), "followers": self.followers.copy(), "follower_mask": self.follower_mask.copy(),
                 "goal": self.goal.copy(), "obstacles": self.obstacles.copy(), "obstacle_mask": self.obstacle_mask.copy(),
                 "t": self.t.copy()}
+
+    # -- persistence (training resumes mid-episode exactly) -------------------------------------
+    _STATE_KEYS = ("leader", "followers", "follower_mask", "goal", "obstacles", "obstacle_vel", "obstacle_mask",
+                   "t", "slot_seed", "episode_index", "episode_seed", "_vehicle_mask")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Every array that defines where the batch stands, copied."""
+        return {k: getattr(self, k).copy() for k in self._STATE_KEYS} | {"_acc": {k: v.copy() for k, v in self._acc.items()}}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for k in self._STATE_KEYS:
+            if state[k].shape != getattr(self, k).shape:
+                raise ValueError(f"env state '{k}' has shape {state[k].shape}, expected {getattr(self, k).shape}")
+            setattr(self, k, state[k].copy())
+        self._acc = {k: v.copy() for k, v in state["_acc"].items()}

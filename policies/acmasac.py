@@ -1,0 +1,163 @@
+"""AC-MASAC: multi-agent soft actor-critic with role-aware attention (SPEC.md "Learner").
+
+One dataclass of hyperparameters, one learner class, one update function to read top to bottom.
+The update is made fast without changing what it computes: twin critics as one batched pass,
+critic weight gradients skipped in the actor step, batches padded only to the stage's followers."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from policies.networks import FollowerActor, LeaderActor, TwinCritic, squashed_sample
+
+
+UPDATE_METRICS = ("loss_q_leader", "loss_q_follower", "loss_pi_leader", "loss_pi_follower", "alpha_leader",
+                  "alpha_follower", "q_leader", "entropy_leader")
+
+
+@dataclass
+class SACConfig:
+    """Every learner hyperparameter in one place (paper appendix; reward scales are ours)."""
+
+    profile: str = "paper"
+    gamma: float = 0.99
+    tau: float = 0.01
+    lr_actor: float = 1e-4
+    lr_critic: float = 3e-4
+    lr_alpha: float = 3e-4
+    batch_size: int = 256
+    target_entropy: float = -0.1
+    init_alpha: float = 0.2
+    reward_scale_leader: float = 0.01  # raw rewards reach +-1000; scaled inside the learner only
+    reward_scale_follower: float = 0.002
+    grad_clip: float = 10.0
+    bf16: bool = False  # bf16 autocast for the forward passes (measured in benchmarks/learner_throughput.py)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class ACMASAC(nn.Module):
+    """Leader actor, shared follower actor, twin critic (+ target) and one temperature per role."""
+
+    def __init__(self, cfg: SACConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.leader = LeaderActor(cfg.profile)
+        self.follower = FollowerActor(cfg.profile)
+        self.critic = TwinCritic(cfg.profile)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.full((2,), float(np.log(cfg.init_alpha))))  # [leader, follower]
+        self._make_optimizers()
+
+    def _make_optimizers(self) -> None:
+        c = self.cfg
+        actor_params = list(self.leader.parameters()) + list(self.follower.parameters())
+        self.opt_actor = torch.optim.Adam(actor_params, lr=c.lr_actor, foreach=True)
+        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=c.lr_critic, foreach=True)
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=c.lr_alpha)
+
+    # -- curriculum transfer -------------------------------------------------------------------
+    def transfer(self) -> None:
+        """Stage change: actors and temperatures kept, critics (and their optimiser) re-initialised."""
+        self.critic = TwinCritic(self.cfg.profile)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=self.cfg.lr_critic, foreach=True)
+
+    # -- acting --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, zl: np.ndarray, zf: np.ndarray, fm: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """Normalised actions (E, 1 + F, 2) for a batch of observations; dropout off (eval mode)."""
+        was = self.training
+        self.eval()
+        tzl = torch.as_tensor(zl, dtype=torch.float32)
+        tzf = torch.as_tensor(zf, dtype=torch.float32)
+        tfm = torch.as_tensor(fm, dtype=torch.bool)
+        a_l, _ = squashed_sample(*self.leader(tzl, tzf, tfm), deterministic)
+        a_f, _ = squashed_sample(*self.follower(tzl, tzf, tfm), deterministic)
+        self.train(was)
+        a_f = a_f * tfm.unsqueeze(-1)
+        return torch.cat([a_l.unsqueeze(1), a_f], dim=1).numpy().astype(np.float64)
+
+    # -- learning ------------------------------------------------------------------------------
+    def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
+        """One SAC gradient step on a batch from StageReplay.sample."""
+        c = self.cfg
+        fm = b["fm"]
+        fmf = fm.float()
+        n_valid = fmf.sum().clamp(min=1.0)
+        alpha = self.log_alpha.detach().exp()
+        autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=c.bf16)
+
+        # Critic: soft Bellman targets from the target twins at the next state, next actions from pi.
+        with torch.no_grad(), autocast:
+            a_l2, lp_l2 = squashed_sample(*self.leader(b["nzl"], b["nzf"], b["nfm"]))
+            a_f2, lp_f2 = squashed_sample(*self.follower(b["nzl"], b["nzf"], b["nfm"]))
+            tq_l, tq_f = self.critic_target(b["nzl"], b["nzf"], b["nfm"], a_l2, a_f2 * b["nfm"].unsqueeze(-1))
+            not_done = 1.0 - b["term"]
+            y_l = b["rl"] * c.reward_scale_leader + c.gamma * not_done * (tq_l.min(0).values.float() - alpha[0] * lp_l2.float())
+            y_f = b["rf"] * c.reward_scale_follower + c.gamma * not_done.unsqueeze(-1) * (tq_f.min(0).values.float() - alpha[1] * lp_f2.float())
+        with autocast:
+            q_l, q_f = self.critic(b["zl"], b["zf"], fm, b["al"], b["af"])
+        q_l, q_f = q_l.float(), q_f.float()
+        loss_q_l = ((q_l - y_l) ** 2).mean(1).sum()
+        loss_q_f = (((q_f - y_f) ** 2) * fmf).sum((1, 2)).sum() / n_valid
+        loss_critic = loss_q_l + loss_q_f
+        self.opt_critic.zero_grad(set_to_none=True)
+        loss_critic.backward()
+        nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip, foreach=True)
+        self.opt_critic.step()
+
+        # Actors: each role maximises its own Q with the other role's replayed action held fixed.
+        # The critic's weights get no gradients here (requires_grad off), only the actions do.
+        self.critic.requires_grad_(False)
+        with autocast:
+            a_l, lp_l = squashed_sample(*self.leader(b["zl"], b["zf"], fm))
+            a_f, lp_f = squashed_sample(*self.follower(b["zl"], b["zf"], fm))
+            a_f = a_f * fm.unsqueeze(-1)
+            ql_new, qf_new = self.critic.policy_values(b["zl"], b["zf"], fm, a_l, a_f, b["al"], b["af"])
+        self.critic.requires_grad_(True)
+        lp_l, lp_f = lp_l.float(), lp_f.float()
+        loss_pi_l = (alpha[0] * lp_l - ql_new.float().min(0).values).mean()
+        loss_pi_f = ((alpha[1] * lp_f - qf_new.float().min(0).values) * fmf).sum() / n_valid
+        self.opt_actor.zero_grad(set_to_none=True)
+        (loss_pi_l + loss_pi_f).backward()
+        nn.utils.clip_grad_norm_(list(self.leader.parameters()) + list(self.follower.parameters()), c.grad_clip, foreach=True)
+        self.opt_actor.step()
+
+        # Temperatures, one per role, towards the target entropy.
+        ent_l = (lp_l.detach() + c.target_entropy).mean()
+        ent_f = ((lp_f.detach() + c.target_entropy) * fmf).sum() / n_valid
+        loss_alpha = -(self.log_alpha[0] * ent_l + self.log_alpha[1] * ent_f)
+        self.opt_alpha.zero_grad(set_to_none=True)
+        loss_alpha.backward()
+        self.opt_alpha.step()
+
+        with torch.no_grad():
+            tgt = list(self.critic_target.parameters())
+            torch._foreach_lerp_(tgt, list(self.critic.parameters()), c.tau)
+        out = torch.stack([loss_q_l, loss_q_f, loss_pi_l, loss_pi_f, alpha[0], alpha[1], q_l.mean(), -lp_l.mean()]).detach()
+        return dict(zip(UPDATE_METRICS, out.tolist()))
+
+    # -- persistence ---------------------------------------------------------------------------
+    def full_state(self) -> dict:
+        return {"cfg": self.cfg.to_dict(), "leader": self.leader.state_dict(), "follower": self.follower.state_dict(),
+                "critic": self.critic.state_dict(), "critic_target": self.critic_target.state_dict(),
+                "log_alpha": self.log_alpha.detach().clone(), "opt_actor": self.opt_actor.state_dict(),
+                "opt_critic": self.opt_critic.state_dict(), "opt_alpha": self.opt_alpha.state_dict()}
+
+    def load_full_state(self, s: dict) -> None:
+        self.leader.load_state_dict(s["leader"])
+        self.follower.load_state_dict(s["follower"])
+        self.critic.load_state_dict(s["critic"])
+        self.critic_target.load_state_dict(s["critic_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(s["log_alpha"])
+        self.opt_actor.load_state_dict(s["opt_actor"])
+        self.opt_critic.load_state_dict(s["opt_critic"])
+        self.opt_alpha.load_state_dict(s["opt_alpha"])

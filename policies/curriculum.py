@@ -1,0 +1,83 @@
+"""The curriculum manager: five stages, advanced on a sliding window of training episodes.
+
+Advance when, over the last W episodes, SR >= theta_SR, the coefficient of variation of the
+episode return <= theta_CV and FKR >= theta_FKR; a per-stage episode cap also advances (SPEC.md)."""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class CurriculumConfig:
+    worlds: tuple[str, ...] = ("world1", "world2", "world3", "world4", "world5")
+    window: int = 15
+    sr_threshold: float = 0.9
+    cv_threshold: float = 0.3
+    fkr_threshold: float = 0.8
+    max_episodes_per_stage: tuple[int, ...] = (3000, 3000, 3000, 3000, 6000)
+    rho_base: float = 0.8
+    rho_decay: float = 0.1
+    rho_min: float = 0.2
+
+
+@dataclass
+class CurriculumManager:
+    """Tracks the stage and its window; `record` returns True when the stage should change."""
+
+    cfg: CurriculumConfig
+    stage: int = 1  # 1-based
+    stage_episodes: int = 0
+    history: list[dict] = field(default_factory=list)  # one entry per completed stage
+    _window: deque = field(default_factory=deque)
+
+    @property
+    def world(self) -> str:
+        return self.cfg.worlds[self.stage - 1]
+
+    @property
+    def final(self) -> bool:
+        return self.stage == len(self.cfg.worlds)
+
+    def window_stats(self) -> dict[str, float]:
+        if not self._window:
+            return {"sr": 0.0, "fkr": 0.0, "cv": float("inf"), "n": 0}
+        w = np.array(self._window)
+        ret = w[:, 2]
+        mean = float(ret.mean())
+        cv = float(ret.std() / abs(mean)) if mean != 0 else float("inf")
+        return {"sr": float(w[:, 0].mean()), "fkr": float(w[:, 1].mean()), "cv": cv, "n": len(w)}
+
+    def criteria_met(self) -> bool:
+        s = self.window_stats()
+        c = self.cfg
+        return s["n"] >= c.window and s["sr"] >= c.sr_threshold and s["cv"] <= c.cv_threshold and s["fkr"] >= c.fkr_threshold
+
+    def record(self, success: bool, fkr: float, episode_return: float) -> bool:
+        """Add one finished training episode; True when this stage is done (criteria or cap)."""
+        self._window.append((float(success), float(fkr), float(episode_return)))
+        while len(self._window) > self.cfg.window:
+            self._window.popleft()
+        self.stage_episodes += 1
+        return self.criteria_met() or self.stage_episodes >= self.cfg.max_episodes_per_stage[self.stage - 1]
+
+    def advance(self) -> bool:
+        """Move to the next stage; False when already at the last one (training then ends)."""
+        self.history.append({"stage": self.stage, "world": self.world, "episodes": self.stage_episodes,
+                             "criteria_met": self.criteria_met(), **self.window_stats()})
+        if self.final:
+            return False
+        self.stage += 1
+        self.stage_episodes = 0
+        self._window.clear()
+        return True
+
+    def state_dict(self) -> dict:
+        return {"stage": self.stage, "stage_episodes": self.stage_episodes, "history": list(self.history), "window": list(self._window)}
+
+    def load_state_dict(self, s: dict) -> None:
+        self.stage, self.stage_episodes, self.history = s["stage"], s["stage_episodes"], list(s["history"])
+        self._window = deque(tuple(x) for x in s["window"])

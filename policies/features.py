@@ -1,0 +1,53 @@
+"""In-graph observation normalisation: raw SI z vectors -> well-scaled network inputs.
+
+The exported ONNX graph contains this transform, so a vehicle feeds raw observations. The paper's
+encoders read the 7 raw components; ours read the same information re-expressed: heading as
+(cos, sin) so it has no jump at +-pi, and the goal / leader / obstacle relative to the vehicle in
+its own heading frame, because that is what steering needs. A few derived inputs, no new ones."""
+
+from __future__ import annotations
+
+import torch
+
+from sim.contract import AIRSPACE_X, AIRSPACE_Y, SENSOR_RANGE, obs_dim
+
+
+def _heading_frame(dx: torch.Tensor, dy: torch.Tensor, psi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    c, s = torch.cos(psi), torch.sin(psi)
+    return dx * c + dy * s, -dx * s + dy * c  # (forward, left)
+
+
+def _common(z: torch.Tensor) -> list[torch.Tensor]:
+    return [z[..., 0] / (AIRSPACE_X / 2) - 1.0, z[..., 1] / (AIRSPACE_Y / 2) - 1.0, torch.cos(z[..., 3]), torch.sin(z[..., 3])]
+
+
+def _extended(z: torch.Tensor) -> list[torch.Tensor]:
+    if z.shape[-1] <= 7:
+        return []
+    rng, brg = z[..., 7], z[..., 8]
+    closeness = 1.0 - rng / SENSOR_RANGE  # 0 when nothing is seen, 1 at the sensor
+    return [closeness * torch.cos(brg), closeness * torch.sin(brg), closeness]
+
+
+def leader_features(z: torch.Tensor) -> torch.Tensor:
+    """z_L -> [x, y, cos psi, sin psi, v, goal direction fwd, left, goal distance, flag, (obstacle fwd, left, closeness)]."""
+    fwd, left = _heading_frame(z[..., 4] - z[..., 0], z[..., 5] - z[..., 1], z[..., 3])
+    dist = torch.sqrt(fwd * fwd + left * left) + 1e-6
+    parts = _common(z) + [(z[..., 2] - 15.0) / 5.0, fwd / dist, left / dist, torch.tanh(dist / 300.0), z[..., 6]] + _extended(z)
+    return torch.stack(parts, dim=-1)
+
+
+def follower_features(z: torch.Tensor) -> torch.Tensor:
+    """z_F -> [x, y, cos psi, sin psi, v, leader fwd, leader left, dv, (obstacle fwd, left, closeness)]."""
+    fwd, left = _heading_frame(z[..., 4] - z[..., 0], z[..., 5] - z[..., 1], z[..., 3])
+    parts = _common(z) + [(z[..., 2] - 20.0) / 10.0, torch.tanh(fwd / 60.0), torch.tanh(left / 60.0),
+                          (z[..., 6] - z[..., 2]) / 10.0] + _extended(z)
+    return torch.stack(parts, dim=-1)
+
+
+def leader_feature_dim(profile: str) -> int:
+    return 9 + (3 if obs_dim(profile) > 7 else 0)
+
+
+def follower_feature_dim(profile: str) -> int:
+    return 8 + (3 if obs_dim(profile) > 7 else 0)

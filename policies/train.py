@@ -1,0 +1,266 @@
+"""`swarm-train`: AC-MASAC through the curriculum, with logs, atomic checkpoints and exact resume.
+
+    swarm-train --config configs/train/acmasac.toml --out runs/NAME [--resume] [--smoke]
+
+The loop: batched environments collect experience with the stochastic policy; every vectorised
+step adds num_envs transitions to the current stage's sub-buffer and runs `updates_per_step`
+gradient updates on a stage-proportional batch; finished episodes feed the curriculum window."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policies.acmasac import ACMASAC, UPDATE_METRICS
+from policies.checkpoint import load, save_atomic
+from policies.curriculum import CurriculumManager
+from policies.replay import StageReplay
+from policies.train_config import TrainConfig, build_train_config, load_train_config
+from sim import rng
+from sim.env import BatchedSwarmEnv
+from sim.worlds import load_world
+
+CHECKPOINT = "checkpoint.pt"
+EPISODE_FIELDS = ("episode", "stage", "world", "updates", "transitions", "success", "fkr", "return", "length", "outcome", "wall_s")
+
+
+def git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=Path(__file__).resolve().parents[1]).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class Trainer:
+    """Owns the learner, the replay, the curriculum and the environments of one run folder."""
+
+    def __init__(self, cfg: TrainConfig, out: Path) -> None:
+        self.cfg, self.out = cfg, out
+        out.mkdir(parents=True, exist_ok=True)
+        torch.set_num_threads(cfg.run.threads)
+        torch.manual_seed(cfg.run.seed)
+        self.learner = ACMASAC(cfg.sac)
+        self.max_followers = load_world(cfg.curriculum.worlds[-1]).max_followers
+        obs_dim = load_world(cfg.curriculum.worlds[0], observation_profile=cfg.run.profile).obs_dim
+        c = cfg.curriculum
+        self.replay = StageReplay(len(c.worlds), cfg.run.replay_capacity, self.max_followers, obs_dim, c.rho_base, c.rho_decay, c.rho_min)
+        self.curriculum = CurriculumManager(c)
+        self.np_rng = np.random.default_rng(cfg.run.seed)
+        self.updates = self.transitions = self.episodes = 0
+        self.wall_s = 0.0  # accumulated over sessions
+        self.finished = False
+        self._make_env()
+
+    # -- environments --------------------------------------------------------------------------
+    def _make_env(self) -> None:
+        r = self.cfg.run
+        self.world = load_world(self.curriculum.world, observation_profile=r.profile)
+        self.env = BatchedSwarmEnv(self.world, r.num_envs)
+        # training seeds: derived from (run seed, stage); evaluation uses a disjoint base (policies.evaluate)
+        self.obs = self.env.reset(seeds=rng.derive_seed(np.uint64(r.seed), np.uint64(self.curriculum.stage),
+                                                        np.arange(r.num_envs, dtype=np.uint64)))
+
+    # -- persistence ---------------------------------------------------------------------------
+    def state(self) -> dict:
+        return {"version": 1, "config": self.cfg.to_dict(), "learner": self.learner.full_state(), "replay": self.replay.state_dict(),
+                "curriculum": self.curriculum.state_dict(), "env": self.env.state_dict(), "obs": self.obs,
+                "counters": {"updates": self.updates, "transitions": self.transitions, "episodes": self.episodes,
+                             "wall_s": self.wall_s, "finished": self.finished},
+                "torch_rng": torch.get_rng_state(), "np_rng": self.np_rng.bit_generator.state, "commit": git_commit()}
+
+    def save(self, name: str = CHECKPOINT) -> None:
+        save_atomic(self.state(), self.out / name)
+
+    def restore(self, s: dict) -> None:
+        self.curriculum.load_state_dict(s["curriculum"])
+        self._make_env()
+        if self.curriculum.stage > 1:
+            self.learner.transfer()  # same module layout as when saved; the weights come next
+        self.learner.load_full_state(s["learner"])
+        self.replay.load_state_dict(s["replay"])
+        self.env.load_state_dict(s["env"])
+        self.obs = s["obs"]
+        c = s["counters"]
+        self.updates, self.transitions, self.episodes, self.wall_s, self.finished = (
+            c["updates"], c["transitions"], c["episodes"], c["wall_s"], c["finished"])
+        torch.set_rng_state(s["torch_rng"])
+        self.np_rng.bit_generator.state = s["np_rng"]
+
+    # -- logging -------------------------------------------------------------------------------
+    def _open_logs(self) -> None:
+        path = self.out / "episodes.csv"
+        new = not path.exists()
+        self._ep_fh = open(path, "a", newline="")
+        self._ep_csv = csv.writer(self._ep_fh)
+        if new:
+            self._ep_csv.writerow(EPISODE_FIELDS)
+        upath = self.out / "updates.csv"
+        unew = not upath.exists()
+        self._up_fh = open(upath, "a", newline="")
+        self._up_csv = csv.writer(self._up_fh)
+        if unew:
+            self._up_csv.writerow(("updates", "stage", "wall_s", "updates_per_s") + UPDATE_METRICS)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+            self.tb = SummaryWriter(str(self.out / "tb"))
+        except ImportError:  # tensorboard is in the train extra; logs still go to CSV
+            self.tb = None
+
+    def _close_logs(self) -> None:
+        self._ep_fh.close()
+        self._up_fh.close()
+        if self.tb:
+            self.tb.close()
+
+    # -- the loop ------------------------------------------------------------------------------
+    def run(self) -> None:
+        r, cur = self.cfg.run, self.curriculum
+        self._open_logs()
+        start = time.monotonic()
+        wall0 = self.wall_s
+        last_ckpt = last_log = start
+        upd_at_log, t_at_log = self.updates, start
+        metrics: dict[str, float] = {}
+        try:
+            while not self.finished:
+                now = time.monotonic()
+                self.wall_s = wall0 + (now - start)
+                if self.wall_s >= r.max_minutes * 60 or (r.max_updates and self.updates >= r.max_updates):
+                    print(f"[train] budget reached ({self.wall_s / 60:.1f} min, {self.updates} updates); checkpointing", flush=True)
+                    break
+                zl, zf, fm = self.obs
+                if cur.stage == 1 and self.transitions < r.warmup_transitions:
+                    act = self.np_rng.uniform(-1, 1, (r.num_envs, 1 + self.max_followers, 2)) * np.concatenate(
+                        [np.ones((r.num_envs, 1, 1)), fm[..., None]], axis=1)
+                else:
+                    act = self.learner.act(zl, zf, fm)
+                res = self.env.step(act)
+                info = res.info
+                self.replay.add(cur.stage, {"zl": zl, "zf": zf, "fm": fm, "al": act[:, 0], "af": act[:, 1:],
+                                            "rl": res.reward_leader, "rf": res.reward_followers,
+                                            "nzl": info["final_obs_leader"], "nzf": info["final_obs_followers"], "nfm": fm,
+                                            "term": res.terminated.astype(np.float32)})
+                self.transitions += r.num_envs
+                self.obs = (res.obs_leader, res.obs_followers, res.follower_mask)
+                stage_done = self._episodes(info) if "episode" in info else False
+                if self.transitions >= r.warmup_transitions or cur.stage > 1:
+                    for _ in range(r.updates_per_step):
+                        batch = self.replay.sample(cur.stage, self.cfg.sac.batch_size, self.world.followers)
+                        metrics = self.learner.update(batch)
+                        self.updates += 1
+                now = time.monotonic()
+                if now - last_log >= r.log_every_s:
+                    rate = (self.updates - upd_at_log) / max(now - t_at_log, 1e-9)
+                    self._progress(rate, metrics)
+                    upd_at_log, t_at_log, last_log = self.updates, now, now
+                if stage_done:
+                    self._change_stage()
+                    last_ckpt = time.monotonic()
+                elif now - last_ckpt >= r.checkpoint_every_s:
+                    self.save()
+                    last_ckpt = now
+        finally:
+            self.wall_s = wall0 + (time.monotonic() - start)
+            self.save()
+            self._close_logs()
+        if self.finished:
+            (self.out / "curriculum.json").write_text(json.dumps(self.curriculum.history, indent=2))
+            print(f"[train] curriculum complete: {json.dumps(self.curriculum.history)}", flush=True)
+
+    def _episodes(self, info: dict) -> bool:
+        ep = info["episode"]
+        stage_done = False
+        for i in np.flatnonzero(ep["done"]):
+            self.episodes += 1
+            ret = float(ep["return_total"][i])
+            row = (self.episodes, self.curriculum.stage, self.curriculum.world, self.updates, self.transitions, int(ep["success"][i]),
+                   round(float(ep["fkr"][i]), 4), round(ret, 2), int(ep["length"][i]), int(ep["outcome"][i]), round(self.wall_s, 1))
+            self._ep_csv.writerow(row)
+            if self.tb:
+                self.tb.add_scalar("episode/return", ret, self.episodes)
+                self.tb.add_scalar("episode/success", float(ep["success"][i]), self.episodes)
+                self.tb.add_scalar("episode/fkr", float(ep["fkr"][i]), self.episodes)
+            stage_done |= self.curriculum.record(bool(ep["success"][i]), float(ep["fkr"][i]), ret)
+        self._ep_fh.flush()
+        return stage_done
+
+    def _progress(self, rate: float, metrics: dict[str, float]) -> None:
+        cur, r = self.curriculum, self.cfg.run
+        w = cur.window_stats()
+        cap = cur.cfg.max_episodes_per_stage[cur.stage - 1]
+        eta_budget = max(r.max_minutes * 60 - self.wall_s, 0)
+        print(f"[train] stage {cur.stage}/{len(cur.cfg.worlds)} ({cur.world}) ep {cur.stage_episodes}/{cap} "
+              f"total ep {self.episodes} | window SR {w['sr']:.2f} FKR {w['fkr']:.2f} CV {w['cv']:.2f} | "
+              f"updates {self.updates} ({rate:.1f}/s) transitions {self.transitions} | "
+              f"alpha L {metrics.get('alpha_leader', float('nan')):.3f} F {metrics.get('alpha_follower', float('nan')):.3f} | "
+              f"elapsed {self.wall_s / 60:.1f} min, budget left {eta_budget / 60:.1f} min", flush=True)
+        self._up_csv.writerow((self.updates, cur.stage, round(self.wall_s, 1), round(rate, 2)) +
+                              tuple(round(metrics.get(k, float("nan")), 5) for k in UPDATE_METRICS))
+        self._up_fh.flush()
+        if self.tb:
+            for k, v in metrics.items():
+                self.tb.add_scalar(f"update/{k}", v, self.updates)
+            self.tb.add_scalar("update/updates_per_s", rate, self.updates)
+
+    def _change_stage(self) -> None:
+        cur = self.curriculum
+        done_stage = cur.stage
+        self.save(f"stage{done_stage}.pt")
+        if not cur.advance():
+            self.finished = True
+            print(f"[train] final stage {done_stage} done", flush=True)
+            return
+        print(f"[train] stage {done_stage} -> {cur.stage} ({cur.world}): actors and alphas kept, critics re-initialised", flush=True)
+        self.learner.transfer()
+        self._make_env()
+        self.save()
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="swarm-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default="configs/train/acmasac.toml")
+    ap.add_argument("--out", required=True, help="run folder (checkpoints, CSV and TensorBoard logs)")
+    ap.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    ap.add_argument("--smoke", action="store_true", help="a tiny run (a few hundred steps) for tests")
+    ap.add_argument("--max-minutes", type=float, help="override run.max_minutes")
+    ap.add_argument("--max-updates", type=int, help="override run.max_updates")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    if args.resume:
+        state = load(out / CHECKPOINT)
+        cfg = build_train_config({k: v for k, v in state["config"].items() if k != "source"}, f"{out / CHECKPOINT} (saved config)")
+        cfg.source = state["config"]["source"]
+    else:
+        if (out / CHECKPOINT).exists():
+            print(f"swarm-train: {out / CHECKPOINT} exists; pass --resume to continue it or choose another --out", file=sys.stderr)
+            return 2
+        cfg = load_train_config(args.config)
+    if args.smoke:
+        cfg.run.num_envs, cfg.run.warmup_transitions, cfg.run.max_updates = 4, 256, cfg.run.max_updates or 40
+        cfg.sac.batch_size = 32
+        cfg.run.log_every_s = 1.0
+    if args.max_minutes is not None:
+        cfg.run.max_minutes = args.max_minutes
+    if args.max_updates is not None:
+        cfg.run.max_updates = args.max_updates
+    trainer = Trainer(cfg, out)
+    if args.resume:
+        trainer.restore(state)
+        print(f"[train] resumed {out} at stage {trainer.curriculum.stage}, {trainer.updates} updates, {trainer.episodes} episodes", flush=True)
+    else:
+        (out / "config.json").write_text(json.dumps(cfg.to_dict() | {"commit": git_commit(), "argv": sys.argv}, indent=2, default=list))
+    trainer.run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

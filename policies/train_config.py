@@ -1,0 +1,120 @@
+"""Training configuration: the TOML under configs/train, validated key by key on load."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from policies.acmasac import SACConfig
+from policies.curriculum import CurriculumConfig
+from sim.contract import PROFILES
+from sim.worlds import ConfigError, world_path
+
+
+@dataclass
+class RunConfig:
+    seed: int = 1
+    profile: str = "extended"
+    num_envs: int = 8
+    updates_per_step: int = 1
+    warmup_transitions: int = 4000
+    max_minutes: float = 150.0
+    max_updates: int = 0  # 0 = no cap (the smoke test uses a small cap)
+    checkpoint_every_s: float = 300.0
+    log_every_s: float = 30.0
+    threads: int = 2
+    replay_capacity: int = 50000
+    algorithm: str = "acmasac"
+
+
+@dataclass
+class TrainConfig:
+    run: RunConfig = field(default_factory=RunConfig)
+    sac: SACConfig = field(default_factory=SACConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    source: str = "<defaults>"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"run": dataclasses.asdict(self.run), "sac": dataclasses.asdict(self.sac),
+                "curriculum": dataclasses.asdict(self.curriculum), "source": self.source}
+
+
+_POSITIVE = {"num_envs", "updates_per_step", "batch_size", "window", "threads", "replay_capacity"}
+_UNIT = {"gamma", "tau", "sr_threshold", "fkr_threshold", "rho_base", "rho_decay", "rho_min"}
+
+
+def _coerce(source: str, table: str, key: str, default: Any, value: Any) -> Any:
+    where = f"{source}: key '{table}.{key}'"
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int) or value < (1 if key in _POSITIVE else 0):
+            raise ConfigError(f"{where}: expected an integer >= {1 if key in _POSITIVE else 0}, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+        if key in _UNIT and not 0.0 <= value <= 1.0:
+            raise ConfigError(f"{where}: expected a number in [0, 1], got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        if key == "profile" and value not in PROFILES:
+            raise ConfigError(f"{where}: expected one of {list(PROFILES)}, got {value!r}")
+        if key == "algorithm" and value not in ("acmasac", "cmasac", "amasac"):
+            raise ConfigError(f"{where}: expected one of ['acmasac', 'cmasac', 'amasac'], got {value!r}")
+        return value
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)) or not value:
+            raise ConfigError(f"{where}: expected a non-empty list, got {value!r}")
+        kind = type(default[0])
+        if not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
+            raise ConfigError(f"{where}: expected a list of {kind.__name__}, got {value!r}")
+        if key == "worlds":
+            for w in value:
+                world_path(w)  # raises a ConfigError naming the unknown world
+        return tuple(value)
+    raise ConfigError(f"{where}: unsupported value {value!r}")
+
+
+def _section(source: str, table: str, cls, data: dict) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: [{table}] must be a table")
+    defaults = cls()
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{source}: unknown key(s) {unknown} in [{table}]; known keys are {sorted(names)}")
+    return cls(**{k: _coerce(source, table, k, getattr(defaults, k), v) for k, v in data.items()})
+
+
+def build_train_config(doc: dict, source: str = "<dict>") -> TrainConfig:
+    unknown = sorted(set(doc) - {"run", "sac", "curriculum"})
+    if unknown:
+        raise ConfigError(f"{source}: unknown table(s) {unknown}; expected [run], [sac], [curriculum]")
+    run = _section(source, "run", RunConfig, doc.get("run", {}))
+    sac = _section(source, "sac", SACConfig, doc.get("sac", {}))
+    cur = _section(source, "curriculum", CurriculumConfig, doc.get("curriculum", {}))
+    sac.profile = run.profile
+    if len(cur.max_episodes_per_stage) != len(cur.worlds):
+        raise ConfigError(f"{source}: key 'curriculum.max_episodes_per_stage': expected {len(cur.worlds)} entries "
+                          f"(one per world), got {len(cur.max_episodes_per_stage)}")
+    return TrainConfig(run, sac, cur, source)
+
+
+def load_train_config(path: str | Path) -> TrainConfig:
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"{path}: training config not found")
+    try:
+        doc = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    return build_train_config(doc, str(path))

@@ -1,0 +1,460 @@
+"""The emulator: N vehicles served by one asyncio loop, physics at a fixed tick of emulated time, real UDP links.
+
+Owns time (emulated = speed x wall), the fleet's unicycle step (sim.contract.step_dynamics, vectorised), the
+dispatch of inbound MAVLink to the vehicle it names, telemetry streaming and the episode clock."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from sim.contract import LEADER, limits_for, step_dynamics, world_to_ned
+from sim.emulator.commands import handle_command, handle_set_mode
+from sim.emulator.episode import Episode, VehicleTruth
+from sim.emulator.mavlink import AUTOPILOT_COMPONENT, mavlink
+from sim.emulator.modes import flavour as get_flavour
+from sim.emulator.params import default_params
+from sim.emulator.services import (ftp_decline, mission_count, param_request_list, param_request_read, param_set,
+                                   ping, timesync)
+from sim.emulator.setpoints import SetpointRejected, decode_setpoint
+from sim.emulator.signing import SigningPolicy, key_for
+from sim.emulator.spawning import swarm_spawn
+from sim.emulator.telemetry import BUILDERS, DEFAULT_RATES, FAST_STREAMS, Geodetic, Snapshot, StreamSchedule
+from sim.emulator.transport import Link, LinkCounters
+from sim.emulator.vehicle import Vehicle
+from sim.worlds import WorldConfig
+
+MAX_CATCHUP_TICKS = 50  # physics ticks per wake; beyond that the emulator slips rather than stalls its links
+SLIP_AFTER_S = 0.25  # wall seconds behind schedule before the clock is re-anchored (and the slip counted)
+MAX_SLEEP_S = 0.05
+HEARTBEAT_PERIOD_S = 1.0  # wall time: MAVSDK times a system out after 3 s of wall time without one
+SIGNING_REFRESH_S = 1.0
+
+# Messages that carry target_system / target_component; others are for everyone.
+_TARGETED = {"COMMAND_LONG", "COMMAND_INT", "SET_POSITION_TARGET_LOCAL_NED", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
+             "PARAM_SET", "MISSION_REQUEST_LIST", "REQUEST_DATA_STREAM"}
+
+
+@dataclass
+class EmulatorConfig:
+    """Everything that shapes an emulator run; the CLI flags map onto these one to one."""
+
+    world: str | Path | WorldConfig = "world5"
+    vehicles: int | None = None  # default: 1 leader + the world's followers
+    flavour: str = "px4"
+    speed: float = 1.0  # emulated seconds per wall second
+    seed: int = 0
+    host: str = "127.0.0.1"  # where the vehicle sockets bind
+    bind_base: int = 14580  # vehicle i binds bind_base + i (0: an ephemeral port each)
+    send_base: int | None = 14540  # vehicle i sends to send_base + i (None: only reply to senders)
+    send_host: str = "127.0.0.1"
+    bind_ports: list[int] | None = None  # explicit per-vehicle ports override the bases
+    send_ports: list[int | None] | None = None
+    gcs_port: int | None = None  # a second link per vehicle sending here (PX4 convention 14550)
+    gcs_bind_base: int = 18570
+    tick_hz: float = 50.0  # physics ticks per emulated second
+    telemetry_hz: float = 50.0  # ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT per emulated second
+    rates: dict[str, float] = field(default_factory=dict)  # per-message overrides, Hz of emulated time
+    altitude_base: float = 20.0  # vehicle i cruises at altitude_base + altitude_step * i
+    altitude_step: float = 2.0
+    home: Geodetic = field(default_factory=Geodetic)
+    truth_log: str | Path | None = None
+    episode_steps: int | None = None  # default: the world's
+    signing_key: bytes | str | Path | None = None  # 32-byte key, or a key file ({sysid} for one per vehicle)
+    allow_unsigned: bool = False
+
+    def validate(self) -> None:
+        if not (math.isfinite(self.speed) and 0.01 <= self.speed <= 1000):
+            raise ValueError(f"speed must be in [0.01, 1000], got {self.speed}")
+        if not (1 <= self.tick_hz <= 2000) or not (0 <= self.telemetry_hz <= 2000):
+            raise ValueError("tick_hz must be in [1, 2000] and telemetry_hz in [0, 2000]")
+        if self.flavour not in ("px4", "ardupilot"):
+            raise ValueError(f"flavour must be 'px4' or 'ardupilot', got {self.flavour!r}")
+        if self.vehicles is not None and not 1 <= self.vehicles <= 1000:
+            raise ValueError(f"vehicles must be in [1, 1000], got {self.vehicles}")
+
+
+class VehicleSession:
+    """One vehicle with its links and stream schedule: the context command handling works in."""
+
+    def __init__(self, emulator: "Emulator", vehicle: Vehicle, schedule: StreamSchedule):
+        self.emulator, self.vehicle, self.schedule = emulator, vehicle, schedule
+        self.links: list[Link] = []
+
+    @property
+    def emu_time(self) -> float:
+        return self.emulator.emu_time
+
+    @property
+    def now_wall(self) -> float:
+        return time.monotonic()
+
+    def snapshot(self) -> Snapshot:
+        return self.emulator._snapshot(self.vehicle.index)
+
+    def send_named(self, name: str, link: Link | None = None, snap: Snapshot | None = None) -> None:
+        """Build message `name` now and send it on `link` (None: every link of the vehicle)."""
+        snap = snap or self.snapshot()
+        for lk in ([link] if link is not None else self.links):
+            lk.send(BUILDERS[name](lk.mav, snap))
+
+    def send_text(self, severity: int, text: str) -> None:
+        for lk in self.links:
+            lk.send(lk.mav.statustext_encode(severity, text[:50].encode()))
+
+    def flush(self) -> None:
+        """Send what a state change owes: queued STATUSTEXT and an immediate heartbeat."""
+        veh = self.vehicle
+        while veh.texts:
+            self.send_text(*veh.texts.pop(0))
+        if veh.state_changed:
+            veh.state_changed = False
+            self.send_named("HEARTBEAT")
+
+
+class Emulator:
+    """N MAVLink vehicles over UDP. Use `await run()` inside a loop, or `start()` / `stop()` around a thread."""
+
+    def __init__(self, config: EmulatorConfig | None = None, **overrides: Any):
+        cfg = dataclasses.replace(config or EmulatorConfig(), **overrides)
+        cfg.validate()
+        self.config = cfg
+        self.flavour = get_flavour(cfg.flavour)
+        world_n = cfg.vehicles
+        if world_n is None:
+            from sim.worlds import load_world
+            world_n = 1 + load_world(cfg.world).followers
+        self.spawn = swarm_spawn(cfg.world, world_n, cfg.seed)
+        self.n = world_n
+        self.roles = self.spawn.roles
+        self.state = self.spawn.states.copy()
+        self.state[:, 2] = 0.0  # landed: the spawn speed is the simulator's, a multirotor on the ground is at rest
+        self.omega = np.zeros(self.n)
+        self.omega_max = np.array([limits_for(int(r)).omega_max for r in self.roles])
+        self.tick = 1.0 / cfg.tick_hz
+        self.emu_time = 0.0
+        self.boot_wall = time.monotonic()
+        self.slipped_s = 0.0
+        rates = dict(DEFAULT_RATES)
+        rates.update({name: cfg.telemetry_hz for name in FAST_STREAMS})
+        rates.update(cfg.rates)
+        unknown = set(rates) - set(BUILDERS)
+        if unknown:
+            raise ValueError(f"unknown telemetry message(s) {sorted(unknown)}; known: {sorted(BUILDERS)}")
+        self.sessions: list[VehicleSession] = []
+        for i in range(self.n):
+            role = int(self.roles[i])
+            alt = cfg.altitude_base + cfg.altitude_step * i
+            veh = Vehicle(index=i, role=role, flavour=self.flavour,
+                          params=default_params(cfg.flavour, i + 1, limits_for(role), alt),
+                          cruise_altitude=alt, home_altitude_amsl=cfg.home.alt)
+            # stagger streams across vehicles so N vehicles do not all send in the same tick
+            phase = (i / max(self.n, 1)) * (1.0 / max(cfg.telemetry_hz, 1.0))
+            self.sessions.append(VehicleSession(self, veh, StreamSchedule(rates, 0.0, phase)))
+        steps = cfg.episode_steps if cfg.episode_steps is not None else self.spawn.world.episode_steps
+        self.episode = Episode(self.spawn.world, self.spawn.goal.copy(), self.spawn.obstacles.copy(),
+                               self.spawn.obstacle_vel.copy(), self.spawn.obstacle_mask.copy(), int(steps),
+                               Path(cfg.truth_log) if cfg.truth_log else None)
+        self.on_ready: Callable[[dict[str, Any]], None] | None = None
+        self._links_open = False
+        self._stopping = False
+        self._ready = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._error: BaseException | None = None
+        self.ready_info: dict[str, Any] = {}
+
+    # ---- links -------------------------------------------------------------------------------------------
+    def _signing_for(self, sysid: int, link_id: int) -> SigningPolicy | None:
+        key = self.config.signing_key
+        if key is None:
+            return None
+        raw = key if isinstance(key, bytes) else key_for(key, sysid)
+        return SigningPolicy(raw, self.config.allow_unsigned, link_id)
+
+    def open(self) -> None:
+        """Bind every vehicle's sockets (raises OSError, with nothing left open, if a port is taken)."""
+        if self._links_open:
+            return
+        cfg = self.config
+        try:
+            for i, sess in enumerate(self.sessions):
+                sysid = i + 1
+                bind = cfg.bind_ports[i] if cfg.bind_ports else (cfg.bind_base + i if cfg.bind_base else 0)
+                if cfg.send_ports is not None:
+                    send = cfg.send_ports[i]
+                else:
+                    send = cfg.send_base + i if cfg.send_base is not None else None
+                target = (cfg.send_host, send) if send else None
+                sess.links.append(Link(sysid, cfg.host, bind, target, self._signing_for(sysid, 0), "api"))
+                if cfg.gcs_port:
+                    gbind = cfg.gcs_bind_base + i if cfg.gcs_bind_base else 0
+                    sess.links.append(Link(sysid, cfg.host, gbind, (cfg.send_host, cfg.gcs_port),
+                                           self._signing_for(sysid, 1), "gcs"))
+        except OSError:
+            self._close_links()
+            raise
+        self._links_open = True
+        self.ready_info = self._ready_banner()
+        self.episode.open_log({k: v for k, v in self.ready_info.items() if k != "event"})
+
+    def _close_links(self) -> None:
+        for sess in self.sessions:
+            for lk in sess.links:
+                lk.close()
+            sess.links.clear()
+        self._links_open = False
+
+    def _ready_banner(self) -> dict[str, Any]:
+        cfg = self.config
+        vehicles = []
+        for sess in self.sessions:
+            veh, links = sess.vehicle, sess.links
+            x, y, v0, psi = (float(a) for a in self.spawn.states[veh.index])
+            vehicles.append({
+                "sysid": veh.sysid, "role": "leader" if veh.role == LEADER else "follower",
+                "bind_port": links[0].port, "send_port": links[0].target[1] if links[0].target else None,
+                "gcs_bind_port": links[1].port if len(links) > 1 else None,
+                "x": x, "y": y, "psi": psi, "spawn_speed": v0, "altitude": veh.cruise_altitude,
+            })
+        return {
+            "event": "ready", "flavour": cfg.flavour, "world": self.spawn.world.name, "seed": cfg.seed,
+            "speed": cfg.speed, "tick_hz": cfg.tick_hz, "telemetry_hz": cfg.telemetry_hz, "host": cfg.host,
+            "gcs_port": cfg.gcs_port, "episode_steps": self.episode.episode_steps, "dt": 0.1,
+            "home": dataclasses.asdict(cfg.home), "goal": self.spawn.goal.tolist(),
+            "obstacles": self.episode.active_obstacles().tolist(),
+            "obstacle_velocities": self.spawn.obstacle_vel[self.spawn.obstacle_mask].tolist(),
+            "obstacle_motion": self.spawn.world.obstacle_motion, "signing": cfg.signing_key is not None,
+            "truth_log": str(cfg.truth_log) if cfg.truth_log else None, "vehicles": vehicles,
+        }
+
+    # ---- state views ---------------------------------------------------------------------------------------
+    def _snapshot(self, i: int) -> Snapshot:
+        return Snapshot(self.sessions[i].vehicle, self.state[i], float(self.omega[i]), self.spawn.states[i],
+                        self.config.home, int(round(self.emu_time * 1000)),
+                        self.episode.active_obstacles())
+
+    def vehicle_state(self, i: int) -> dict[str, Any]:
+        """Ground truth of vehicle i (index, sysid - 1): world x, y, v, psi, altitude, mode, armed."""
+        veh = self.sessions[i].vehicle
+        x, y, v, psi = (float(a) for a in self.state[i])
+        return {"x": x, "y": y, "v": v, "psi": psi, "alt": veh.altitude, "mode": veh.mode, "armed": veh.armed,
+                "landed_state": veh.landed_state}
+
+    @property
+    def truth_records(self) -> list[dict[str, Any]]:
+        return self.episode.records
+
+    def counters(self) -> dict[str, int]:
+        """Totals over every link: received, dropped by cause, sent."""
+        total = LinkCounters()
+        for sess in self.sessions:
+            for lk in sess.links:
+                for f in dataclasses.fields(LinkCounters):
+                    setattr(total, f.name, getattr(total, f.name) + getattr(lk.counters, f.name))
+        out = dataclasses.asdict(total)
+        out["dropped"] = total.dropped
+        return out
+
+    # ---- inbound -------------------------------------------------------------------------------------------
+    def _on_readable(self, sess: VehicleSession, link: Link) -> None:
+        for msg in link.receive():
+            try:
+                self._dispatch(sess, link, msg)
+            except Exception:  # hostile values must never take the emulator down
+                link.counters.rejected += 1
+        sess.flush()
+
+    def _dispatch(self, sess: VehicleSession, link: Link, m) -> None:
+        kind = m.get_type()
+        veh = sess.vehicle
+        src_sys, src_comp = m.get_srcSystem(), m.get_srcComponent()
+        if kind == "HEARTBEAT":
+            return
+        if kind in _TARGETED:
+            if m.target_system not in (0, veh.sysid) or m.target_component not in (0, AUTOPILOT_COMPONENT):
+                link.counters.wrong_target += 1
+                return
+        elif kind in ("SET_MODE", "FILE_TRANSFER_PROTOCOL") and m.target_system not in (0, veh.sysid):
+            link.counters.wrong_target += 1
+            return
+        if kind == "COMMAND_LONG":
+            params = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+            self._ack(link, m.command, handle_command(sess, link, m.command, params), src_sys, src_comp)
+        elif kind == "COMMAND_INT":
+            params = [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
+            self._ack(link, m.command, handle_command(sess, link, m.command, params), src_sys, src_comp)
+        elif kind == "SET_MODE":
+            self._ack(link, mavlink.MAV_CMD_DO_SET_MODE, handle_set_mode(sess, m), src_sys, src_comp)
+        elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._setpoint(sess, link, m)
+        elif kind == "PARAM_REQUEST_LIST":
+            param_request_list(link, veh.params)
+        elif kind == "PARAM_REQUEST_READ":
+            param_request_read(link, veh.params, m)
+        elif kind == "PARAM_SET":
+            if not param_set(link, veh.params, m):
+                link.counters.rejected += 1
+        elif kind == "FILE_TRANSFER_PROTOCOL":
+            ftp_decline(link, m, src_sys, src_comp)
+        elif kind == "PING":
+            ping(link, m, src_sys, src_comp)
+        elif kind == "TIMESYNC":
+            timesync(link, m)
+        elif kind == "MISSION_REQUEST_LIST":
+            mission_count(link, m, src_sys, src_comp)
+
+    @staticmethod
+    def _ack(link: Link, command: int, result: int, src_sys: int, src_comp: int) -> None:
+        link.send(link.mav.command_ack_encode(command, result, 0, 0, src_sys, src_comp))
+
+    def _setpoint(self, sess: VehicleSession, link: Link, m) -> None:
+        veh = sess.vehicle
+        if not self.flavour.setpoint_mode_needs_stream and veh.mode != self.flavour.setpoint_mode:
+            return  # ArduCopter ignores position targets outside GUIDED
+        x, y, v, psi = self.state[veh.index]
+        yaw_ned = float(world_to_ned(x, y, psi)[3])
+        try:
+            sp = decode_setpoint(m, yaw_ned, veh.altitude)
+        except SetpointRejected:
+            link.counters.rejected += 1
+            return
+        veh.receive_setpoint(sp, float(v), time.monotonic())
+
+    # ---- time ----------------------------------------------------------------------------------------------
+    def _physics(self, dt: float, now_wall: float) -> None:
+        n = self.n
+        ctrl = np.zeros((n, 2))
+        move = np.zeros(n, dtype=bool)
+        floor = np.zeros(n, dtype=bool)
+        for i, sess in enumerate(self.sessions):
+            c = sess.vehicle.tick(float(self.state[i, 2]), float(self.state[i, 3]), dt, now_wall)
+            move[i], floor[i] = c.move, c.enforce_min_speed
+            ctrl[i, 0], ctrl[i, 1] = c.u, c.omega
+        new = self.state.copy()
+        flying = move & floor
+        hovering = move & ~floor
+        if flying.any():
+            new[flying] = step_dynamics(self.state[flying], ctrl[flying], self.roles[flying], dt, True)
+        if hovering.any():
+            new[hovering] = step_dynamics(self.state[hovering], ctrl[hovering], self.roles[hovering], dt, False)
+        new[~move, 2] = 0.0
+        self.state = new
+        self.omega = np.where(move, np.clip(ctrl[:, 1], -self.omega_max, self.omega_max), 0.0)
+        self.emu_time += dt
+        ep = self.episode
+        if not ep.finished:
+            all_flying = ep.started or all(s.vehicle.flying_setpoints(now_wall) for s in self.sessions)
+            ep.advance(dt, self.emu_time, all_flying)
+            if ep.due(self.emu_time):
+                truths = [VehicleTruth(s.vehicle.sysid, "leader" if s.vehicle.role == LEADER else "follower",
+                                       *(float(a) for a in self.state[s.vehicle.index]), s.vehicle.altitude,
+                                       s.vehicle.mode) for s in self.sessions]
+                _, texts = ep.evaluate(self.emu_time, self.state, truths)
+                for who, text in texts:
+                    sev = mavlink.MAV_SEVERITY_NOTICE if who is None else mavlink.MAV_SEVERITY_CRITICAL
+                    for s in (self.sessions if who is None else [self.sessions[who]]):
+                        s.vehicle.say(sev, text)
+
+    def _service(self, now_wall: float) -> None:
+        beat = now_wall >= self._next_heartbeat
+        if beat:
+            self._next_heartbeat = max(self._next_heartbeat + HEARTBEAT_PERIOD_S, now_wall - HEARTBEAT_PERIOD_S)
+        for sess in self.sessions:
+            due = sess.schedule.due(self.emu_time)
+            if beat:
+                due.append("HEARTBEAT")
+                sess.vehicle.state_changed = False
+            if due:
+                snap = sess.snapshot()
+                for name in due:
+                    sess.send_named(name, None, snap)
+            sess.flush()
+        if now_wall >= self._next_signing_refresh:
+            self._next_signing_refresh = now_wall + SIGNING_REFRESH_S
+            for sess in self.sessions:
+                for lk in sess.links:
+                    lk.refresh_signing_clock()
+
+    async def run(self) -> None:
+        """Serve until stop() (or request_stop()); sockets are closed on the way out."""
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        self.open()
+        for sess in self.sessions:
+            for lk in sess.links:
+                loop.add_reader(lk.fileno(), self._on_readable, sess, lk)
+        speed, tick = self.config.speed, self.tick
+        wall_anchor, emu_anchor = time.monotonic(), self.emu_time
+        self._next_heartbeat = wall_anchor
+        self._next_signing_refresh = wall_anchor
+        self._ready.set()
+        if self.on_ready is not None:
+            self.on_ready(self.ready_info)
+        try:
+            while not self._stopping:
+                now = time.monotonic()
+                target = emu_anchor + (now - wall_anchor) * speed
+                ticks = 0
+                while self.emu_time + tick <= target + 1e-9 and ticks < MAX_CATCHUP_TICKS:
+                    self._physics(tick, now)
+                    ticks += 1
+                if target - self.emu_time > SLIP_AFTER_S * speed:  # overloaded: drop time rather than burst
+                    self.slipped_s += (target - self.emu_time) / speed
+                    wall_anchor, emu_anchor = now, self.emu_time
+                self._service(now)
+                next_tick = wall_anchor + (self.emu_time + tick - emu_anchor) / speed
+                await asyncio.sleep(min(max(next_tick - time.monotonic(), 0.0), MAX_SLEEP_S))
+        finally:
+            for sess in self.sessions:
+                for lk in sess.links:
+                    try:
+                        loop.remove_reader(lk.fileno())
+                    except (ValueError, OSError):
+                        pass
+            self._close_links()
+            self.episode.close()
+
+    def request_stop(self) -> None:
+        """Ask run() to return at its next wake (safe from signal handlers and other threads)."""
+        self._stopping = True
+
+    # ---- thread helpers ------------------------------------------------------------------------------------
+    def start(self, timeout: float = 10.0) -> "Emulator":
+        """Run in a background thread; returns once the sockets are bound (raises what startup raised)."""
+        def target() -> None:
+            try:
+                asyncio.run(self.run())
+            except BaseException as exc:  # surfaced by start() / stop()
+                self._error = exc
+                self._ready.set()
+
+        self._thread = threading.Thread(target=target, name="swarm-emulator", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout):
+            self.stop()
+            raise TimeoutError("emulator did not become ready")
+        if self._error is not None:
+            raise self._error
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop the background thread started by start() and release the ports."""
+        self.request_stop()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def __enter__(self) -> "Emulator":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

@@ -1,0 +1,70 @@
+"""World configs: the five curriculum stages load, overrides apply, and bad configs fail clearly."""
+
+import pytest
+
+from sim.worlds import WORLD_DIR, ConfigError, load_world
+
+
+@pytest.mark.parametrize("name, followers, obstacles", [
+    ("world1", 1, 0), ("world2", 2, 1), ("world3", 3, 2), ("world4", 4, 2), ("world5", 5, 3),
+])
+def test_curriculum_worlds(name, followers, obstacles):
+    w = load_world(name)
+    assert (w.name, w.followers, w.obstacles) == (name, followers, obstacles)
+    assert w.episode_steps == 1000 and w.noise_std == 0.1 and w.obstacle_motion == "dynamic"
+    assert w.source.endswith(f"{name}.toml")
+
+
+def test_overrides_apply_and_validate():
+    w = load_world("world5", noise_std=0.0, obstacle_motion="static", observation_profile="extended")
+    assert (w.noise_std, w.obstacle_motion, w.obs_dim) == (0.0, "static", 9)
+    with pytest.raises(ConfigError, match=r"key 'noise_std': expected a number in \[0.0, 100.0\], got -1"):
+        load_world("world5", noise_std=-1)
+
+
+def _write(tmp_path, body: str):
+    p = tmp_path / "bad.toml"
+    p.write_text("[world]\n" + body)
+    return p
+
+
+@pytest.mark.parametrize("body, key, expected", [
+    ('followrs = 3\n', "followrs", "unknown key"),
+    ('followers = "five"\n', "followers", "an integer in [1, 64]"),
+    ('followers = 0\n', "followers", "an integer in [1, 64]"),
+    ('episode_steps = 2.5\n', "episode_steps", "an integer"),
+    ('obstacle_motion = "wobbly"\n', "obstacle_motion", "one of ['dynamic', 'static']"),
+    ('goal_x = [600.0, 500.0]\n', "goal_x", "low <= high"),
+    ('goal_x = [500.0]\n', "goal_x", "a [low, high] pair"),
+    ('leader_spawn_y = [0.0, 650.0]\n', "leader_spawn_y", "inside the airspace y in [0.0, 600.0]"),
+    ('obstacle_speed = [-1.0, 3.0]\n', "obstacle_speed", "non-negative speeds"),
+    ('noise_std = true\n', "noise_std", "a number"),
+    ('followers = 6\n', "max_followers", "at least followers = 6"),
+])
+def test_validation_errors_name_file_key_and_expectation(tmp_path, body, key, expected):
+    p = _write(tmp_path, body)
+    with pytest.raises(ConfigError) as err:
+        load_world(p)
+    msg = str(err.value)
+    assert str(p) in msg and key in msg and expected in msg
+
+
+def test_file_level_errors(tmp_path):
+    with pytest.raises(ConfigError, match="unknown world 'world9': expected one of .*world5"):
+        load_world("world9")
+    with pytest.raises(ConfigError, match="world file not found"):
+        load_world(tmp_path / "missing.toml")
+    p = tmp_path / "broken.toml"
+    p.write_text("[world\nfollowers = 1\n")
+    with pytest.raises(ConfigError, match=f"{p}: not valid TOML"):
+        load_world(p)
+    p.write_text("[world]\nfollowers = 1\n[extra]\nx = 1\n")
+    with pytest.raises(ConfigError, match=r"expected exactly one \[world\] table"):
+        load_world(p)
+
+
+def test_every_shipped_world_file_validates():
+    names = sorted(q.stem for q in WORLD_DIR.glob("*.toml"))
+    assert {"world1", "world2", "world3", "world4", "world5"} <= set(names)
+    for n in names:
+        load_world(n)
