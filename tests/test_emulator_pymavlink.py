@@ -49,6 +49,7 @@ class Client:
         raise AssertionError(f"no {types} within {timeout} s")
 
     def command(self, cmd: int, *params: float) -> int:
+        self.drain()  # a backlog could overflow the socket buffer and drop the ACK
         p = list(params) + [0.0] * (7 - len(params))
         self.m.mav.command_long_send(self.sysid, 1, cmd, 0, *p)
         return self.recv(("COMMAND_ACK",), cond=lambda a: a.command == cmd).result
