@@ -245,5 +245,12 @@ def summarize(records: Iterable[EpisodeRecord], n_boot: int = 2000, seed: int = 
         "min_separation": {"mean": float(finite.mean()) if finite.size else None,
                            "min": float(finite.min()) if finite.size else None},
         "path_length": {"mean": float(np.mean([r.path_length for r in recs]))},
-        "return_leader": {"mean": float(np.mean([r.return_leader for r in recs]))},
+        "return_leader": {"mean": _finite_mean([r.return_leader for r in recs])},
     }
+
+
+def _finite_mean(values: list[float]) -> float | None:
+    """Mean of the known (finite) values; None when none is known (records scored without returns)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else None

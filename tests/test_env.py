@@ -101,7 +101,7 @@ def _scripted_env(world="world2", **overrides):
     env.followers[0, 0] = [340.0, 300.0, 10.0, 0.0]
     env.followers[0, 1] = [340.0, 290.0, 10.0, 0.0]
     env.goal[0] = [600.0, 500.0]
-    env.obstacles[0, 0] = [100.0, 500.0]
+    env.obstacles[0, 0] = [460.0, 210.0]  # inside the obstacle region (outside, motion would reflect it in)
     return env
 
 
@@ -136,7 +136,8 @@ def test_follower_collision_penalises_that_follower():
     env.obstacles[0, 0] = [341.0, 270.5]  # 19.5 m south of follower 1 after the step, 30+ m from the others
     r = _step_still(env)
     assert r.info["outcome"][0] == FOLLOWER_COLLISION and r.terminated[0]
-    assert r.reward_followers[0, 1] < -400 and r.reward_followers[0, 0] > 0
+    # follower 1 is still 14 m from the leader at its speed: +100 +100, then the -500 penalty
+    assert r.reward_followers[0, 1] == pytest.approx(100 + 100 - 500) and r.reward_followers[0, 0] == pytest.approx(200)
 
 
 def test_leader_geofence_is_a_failure():
@@ -146,7 +147,8 @@ def test_leader_geofence_is_a_failure():
     env.followers[0, 1] = [20.0, 320.0, 10.0, 0.0]
     r = _step_still(env)
     assert r.info["outcome"][0] == LEADER_GEOFENCE and r.terminated[0]
-    assert r.reward_leader[0] < -500
+    # r_g + r_e (-1) + r_s1 (two matched followers, +2) + the -500 breach
+    assert r.reward_leader[0] == pytest.approx(-0.001 * math.hypot(600.5, 200.0) - 1 + 2 - 500)
 
 
 def test_follower_geofence_is_a_failure_and_penalises_that_follower():
@@ -156,7 +158,7 @@ def test_follower_geofence_is_a_failure_and_penalises_that_follower():
     env.followers[0, 1] = [340.0, 599.5, 10.0, math.pi / 2]  # leaves northward
     r = _step_still(env)
     assert r.info["outcome"][0] == FOLLOWER_GEOFENCE and r.terminated[0]
-    assert r.reward_followers[0, 1] < -400 and r.reward_followers[0, 0] > 0
+    assert r.reward_followers[0, 1] == pytest.approx(100 + 100 - 500) and r.reward_followers[0, 0] == pytest.approx(200)
 
 
 def test_truncation_at_step_limit_is_not_termination():
@@ -168,15 +170,15 @@ def test_truncation_at_step_limit_is_not_termination():
 
 
 def test_padding_followers_never_move_and_get_nothing():
-    env = BatchedSwarmEnv("world2", 4, max_followers=5)
+    env = BatchedSwarmEnv("world2", 4, autoreset=False, max_followers=5)
     z_l, z_f, fm = env.reset(seed=9)
     assert fm.sum(-1).tolist() == [2, 2, 2, 2]
-    pad_before = env.followers[:, 2:].copy()
+    pad_before, active_before = env.followers[:, 2:].copy(), env.followers[:, :2].copy()
     for a in random_actions(4, 30, 4, 5):
         r = env.step(a)
         assert np.all(r.obs_followers[:, 2:] == 0) and np.all(r.reward_followers[:, 2:] == 0)
-    moved = ~np.isclose(env.followers[:, 2:], pad_before).all(axis=(1, 2))
-    assert not moved[env.t > 0].any()  # slots that reset in between were respawned, the others never moved
+    assert np.array_equal(env.followers[:, 2:], pad_before)
+    assert not np.isclose(env.followers[:, :2, :2], active_before[..., :2]).any()  # the active ones flew
 
 
 def test_obstacles_stay_in_their_region_and_reflect():
