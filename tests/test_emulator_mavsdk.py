@@ -1,0 +1,104 @@
+"""MAVSDK 4.1 (mavsdk.asyncio) flies the emulator over loopback UDP, both flavours: discovery, health and
+armability, arm, takeoff, offboard body velocity + yaw speed with telemetry that follows the unicycle, and
+offboard stop to hold."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+
+import pytest
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityBodyYawspeed
+from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+
+from sim.contract import LEADER, limits_for
+from sim.emulator import Emulator
+
+SPEED = 5.0
+FORWARD, YAW_SPEED_DEG = 12.0, 10.0  # m/s, deg/s (a right turn)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+async def first(gen, cond=lambda x: True, timeout=10.0):
+    async def scan():
+        async for item in gen:
+            if cond(item):
+                return item
+    try:
+        return await asyncio.wait_for(scan(), timeout)
+    finally:
+        await gen.aclose()
+
+
+async def wait_until(pred, timeout=10.0):
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout
+    while not pred():
+        assert loop.time() < end, "condition not met in time"
+        await asyncio.sleep(0.05)
+
+
+@pytest.mark.parametrize("flavour,url_kind", [("px4", "udpin"), ("ardupilot", "udpout")])
+async def test_mavsdk_flies_offboard_body_velocity(flavour, url_kind):
+    if url_kind == "udpin":  # the PX4 convention: the vehicle sends to the port the client listens on
+        listen = free_udp_port()
+        emu = Emulator(flavour=flavour, vehicles=2, bind_base=0, send_ports=[listen, None], speed=SPEED, telemetry_hz=20)
+        url = f"udpin://127.0.0.1:{listen}"
+    else:  # the client sends first; the emulator replies to whoever talks to its port
+        emu = Emulator(flavour=flavour, vehicles=2, bind_base=0, send_base=None, speed=SPEED, telemetry_hz=20)
+        url = None
+    emu.start()
+    try:
+        url = url or f"udpout://127.0.0.1:{emu.ready_info['vehicles'][0]['bind_port']}"
+        async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as mavsdk:
+            await mavsdk.add_any_connection(url)
+            system = await mavsdk.first_autopilot(timeout_s=10.0)
+            assert system is not None and await system.get_system_id() == 1
+            tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+            health = await first(tel.subscribe_health(), lambda h: h.is_armable and h.is_home_position_ok)
+            assert health.is_gyrometer_calibration_ok and health.is_global_position_ok and health.is_local_position_ok
+
+            await act.arm()
+            await first(tel.subscribe_armed(), lambda a: a)
+            await act.takeoff()
+            await first(tel.subscribe_in_air(), lambda a: a)
+            await wait_until(lambda: emu.vehicle_state(0)["landed_state"] == 2 and emu.vehicle_state(0)["v"] == 0.0)
+            rel_alt = (await tel.position()).relative_altitude_m
+            assert rel_alt == pytest.approx(emu.vehicle_state(0)["alt"], abs=0.05) and rel_alt > 1.0
+
+            await off.set_velocity_body(VelocityBodyYawspeed(FORWARD, 0.0, 0.0, YAW_SPEED_DEG))
+            await off.start()
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD)
+            await asyncio.sleep(0.2)  # 1 s emulated: 10 -> 12 m/s takes 2/3 s at the leader's 3 m/s^2
+            # telemetry moves as the unicycle does: speed as commanded, velocity along the heading, heading
+            # turning at the commanded yaw speed (rates from the emulated ATTITUDE timestamps)
+            a = await first(tel.subscribe_attitude_euler())
+            vel = await first(tel.subscribe_velocity_ned())
+            await asyncio.sleep(0.3)
+            b = await first(tel.subscribe_attitude_euler())
+            assert math.hypot(vel.north_m_s, vel.east_m_s) == pytest.approx(FORWARD, abs=0.05)
+            assert abs(vel.down_m_s) < 0.01
+            course = math.degrees(math.atan2(vel.east_m_s, vel.north_m_s))
+            assert math.remainder(course - a.yaw_deg, 360) == pytest.approx(0.0, abs=YAW_SPEED_DEG * 0.2)
+            dt = (b.timestamp_us - a.timestamp_us) / 1e6
+            assert dt > 0.5
+            rate = math.remainder(b.yaw_deg - a.yaw_deg, 360) / dt
+            assert rate == pytest.approx(YAW_SPEED_DEG, rel=0.02)
+            assert emu.vehicle_state(0)["v"] == pytest.approx(FORWARD)
+            assert emu.vehicle_state(0)["v"] <= limits_for(LEADER).v_max
+
+            await off.stop()
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
+            assert emu.vehicle_state(0)["mode"] == ("HOLD" if flavour == "px4" else "BRAKE")
+            await wait_until(lambda: emu.vehicle_state(0)["v"] == 0.0, timeout=3.0)  # braked to a hover
+            assert emu.vehicle_state(1)["armed"] is False  # the other vehicle was not touched
+    finally:
+        emu.stop()
