@@ -286,3 +286,10 @@ class BatchedSwarmEnv:
                 raise ValueError(f"env state '{k}' has shape {state[k].shape}, expected {getattr(self, k).shape}")
             setattr(self, k, state[k].copy())
         self._acc = {k: v.copy() for k, v in state["_acc"].items()}
+        # derived caches: recomputed, and episodes drawn ahead are dropped (they are redrawn
+        # identically from (slot seed, episode index) when needed)
+        i, j = self._pairs
+        self._pair_ok = self._vehicle_mask[:, i] & self._vehicle_mask[:, j]
+        self._all_followers = bool(self.follower_mask.all())
+        self._all_obstacles = bool(self.obstacle_mask.all())
+        self._next_ok[:] = False
