@@ -1,0 +1,94 @@
+"""`swarm-emulator`: the command line of the MAVLink SITL emulator.
+
+Prints one JSON "ready" line on stdout once every port is bound (the launcher parses it), serves until SIGINT or
+SIGTERM, then releases the ports and exits 0; counters go to stderr as JSON on the way out."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import signal
+import sys
+
+from sim.emulator.emulator import Emulator, EmulatorConfig
+from sim.emulator.telemetry import Geodetic
+from sim.worlds import ConfigError
+
+
+def _rate(text: str) -> tuple[str, float]:
+    name, _, hz = text.partition("=")
+    try:
+        return name.strip().upper(), float(hz)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MESSAGE=HZ, got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm-emulator", description=__doc__.split("\n\n")[0])
+    p.add_argument("--world", default="world5", help="world name (configs/worlds) or a TOML path")
+    p.add_argument("--vehicles", type=int, default=None, help="vehicle count (default: 1 leader + the world's followers)")
+    p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
+    p.add_argument("--speed", type=float, default=1.0, help="emulated seconds per wall second")
+    p.add_argument("--seed", type=int, default=0, help="episode seed of the spawn (as the simulator's)")
+    p.add_argument("--host", default="127.0.0.1", help="address the vehicle sockets bind")
+    p.add_argument("--bind-base", type=int, default=14580, help="vehicle i binds BIND_BASE+i (0: ephemeral)")
+    p.add_argument("--send-base", type=int, default=14540, help="vehicle i sends to SEND_BASE+i (-1: reply only)")
+    p.add_argument("--send-host", default="127.0.0.1")
+    p.add_argument("--gcs-port", type=int, default=None, help="also stream to a GCS on this port (PX4: 14550)")
+    p.add_argument("--gcs-bind-base", type=int, default=18570)
+    p.add_argument("--tick-hz", type=float, default=50.0, help="physics ticks per emulated second")
+    p.add_argument("--telemetry-hz", type=float, default=50.0, help="ATTITUDE / LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate")
+    p.add_argument("--rate", type=_rate, action="append", default=[], metavar="MSG=HZ", help="override one stream's rate")
+    p.add_argument("--altitude-base", type=float, default=20.0)
+    p.add_argument("--altitude-step", type=float, default=2.0)
+    p.add_argument("--home", type=float, nargs=3, metavar=("LAT", "LON", "ALT"), default=None,
+                   help="geodetic position of the world origin")
+    p.add_argument("--truth-log", default=None, help="ground-truth JSON-lines log")
+    p.add_argument("--episode-steps", type=int, default=None, help="step limit (default: the world's)")
+    p.add_argument("--signing-key", default=None, help="key file (32 bytes, 64 hex, or passphrase); {sysid} allowed")
+    p.add_argument("--allow-unsigned", action="store_true", help="with --signing-key, accept unsigned frames too")
+    return p
+
+
+def config_from_args(a: argparse.Namespace) -> EmulatorConfig:
+    return EmulatorConfig(
+        world=a.world, vehicles=a.vehicles, flavour=a.flavour, speed=a.speed, seed=a.seed, host=a.host,
+        bind_base=a.bind_base, send_base=None if a.send_base < 0 else a.send_base, send_host=a.send_host,
+        gcs_port=a.gcs_port, gcs_bind_base=a.gcs_bind_base, tick_hz=a.tick_hz, telemetry_hz=a.telemetry_hz,
+        rates=dict(a.rate), altitude_base=a.altitude_base, altitude_step=a.altitude_step,
+        home=Geodetic(*a.home) if a.home else Geodetic(), truth_log=a.truth_log, episode_steps=a.episode_steps,
+        signing_key=a.signing_key, allow_unsigned=a.allow_unsigned,
+    )
+
+
+async def _serve(emu: Emulator) -> None:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, emu.request_stop)
+    emu.on_ready = lambda info: print(json.dumps(info), flush=True)
+    await emu.run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.allow_unsigned and not args.signing_key:
+        print("swarm-emulator: --allow-unsigned needs --signing-key", file=sys.stderr)
+        return 2
+    try:
+        emu = Emulator(config_from_args(args))
+    except (ConfigError, ValueError, OSError) as exc:
+        print(f"swarm-emulator: {exc}", file=sys.stderr)
+        return 2
+    try:
+        asyncio.run(_serve(emu))
+    except OSError as exc:  # a port already taken
+        print(f"swarm-emulator: {exc}", file=sys.stderr)
+        return 1
+    print(json.dumps({"event": "stopped", "emulated_s": round(emu.emu_time, 3), "slipped_s": round(emu.slipped_s, 3),
+                      "counters": emu.counters()}), file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
