@@ -1,0 +1,96 @@
+"""MAVProxy 1.8.75 against the ArduPilot flavour over loopback UDP: connects without a human, falls back from
+MAVLink FTP to the parameter protocol and fetches every parameter, and switches the copter to GUIDED."""
+
+from __future__ import annotations
+
+import os
+import queue
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from sim.emulator import Emulator
+
+MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
+
+
+class MAVProxyProcess:
+    """mavproxy.py in a subprocess; its output lines are collected by a reader thread."""
+
+    def __init__(self, port: int, cwd: Path, extra: list[str], stdin: bool = False):
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.log: list[str] = []
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.p = subprocess.Popen([sys.executable, str(MAVPROXY), f"--master=udpout:127.0.0.1:{port}", "--no-state",
+                                   *extra], cwd=cwd, env=env, text=True, stdout=subprocess.PIPE,
+                                  stderr=subprocess.STDOUT, stdin=subprocess.PIPE if stdin else subprocess.DEVNULL)
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self):
+        for line in self.p.stdout:
+            self.lines.put(line.rstrip())
+
+    def expect(self, text: str, timeout: float = 20.0) -> str:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            try:
+                line = self.lines.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            self.log.append(line)
+            if text in line:
+                return line
+        raise AssertionError(f"MAVProxy never printed {text!r}; output:\n" + "\n".join(self.log))
+
+    def send(self, command: str):
+        self.p.stdin.write(command + "\n")
+        self.p.stdin.flush()
+
+    def close(self):
+        self.p.terminate()
+        try:
+            self.p.wait(5)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            self.p.wait(5)
+
+
+@pytest.fixture
+def emulator():
+    emu = Emulator(flavour="ardupilot", vehicles=1, bind_base=0, send_base=None, speed=1.0, telemetry_hz=10).start()
+    yield emu
+    emu.stop()
+
+
+def test_mavproxy_non_interactive_connects_and_fetches_parameters(emulator, tmp_path):
+    port = emulator.ready_info["vehicles"][0]["bind_port"]
+    mp = MAVProxyProcess(port, tmp_path, ["--non-interactive", "--cmd", "set heartbeat 1"])
+    try:
+        mp.expect("online system 1")
+        mp.expect("Mode STABILIZE")
+        n = len(emulator.sessions[0].vehicle.params)
+        mp.expect(f"Received {n} parameters", timeout=25.0)  # after MAVLink FTP was declined
+    finally:
+        mp.close()
+    assert emulator.counters()["malformed"] == 0
+
+
+def test_mavproxy_sets_guided_and_a_parameter(emulator, tmp_path):
+    port = emulator.ready_info["vehicles"][0]["bind_port"]
+    mp = MAVProxyProcess(port, tmp_path, [], stdin=True)  # commands come from this script, not a person
+    try:
+        mp.expect("online system 1")
+        mp.send("mode GUIDED")
+        mp.expect("GUIDED>")
+        assert emulator.vehicle_state(0)["mode"] == "GUIDED"
+        mp.expect("Received", timeout=25.0)
+        mp.send("param set GUID_TIMEOUT 2.5")
+        mp.send("param show GUID_TIMEOUT")
+        mp.expect("GUID_TIMEOUT     2.5")
+        assert emulator.sessions[0].vehicle.params["GUID_TIMEOUT"] == pytest.approx(2.5)
+    finally:
+        mp.close()
