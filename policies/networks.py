@@ -127,6 +127,24 @@ class FollowerActor(nn.Module):
         return _split(self.head(ctx))
 
 
+    def forward_single(self, z_self: torch.Tensor, z_leader: torch.Tensor, z_others: torch.Tensor, others_mask: torch.Tensor,
+                       leader_valid: torch.Tensor):
+        """One follower's view, as a vehicle has it: (B, D), (B, D), (B, M, D), (B, M), (B,) -> (B, 2) each.
+
+        Its keys are the leader, itself and its M teammates: the same set `forward` gives follower
+        i, so the two agree (attention does not depend on key order)."""
+        f_self = follower_features(z_self)
+        e_self = self.enc_self(f_self)
+        e_lead = self.enc_leader(leader_features(z_leader))
+        e_me = self.enc_other(f_self)
+        e_oth = self.enc_other(follower_features(z_others))
+        entities = torch.cat([e_lead.unsqueeze(1), e_me.unsqueeze(1), e_oth], dim=1)
+        valid = torch.cat([leader_valid.reshape(-1, 1).bool(), torch.ones_like(leader_valid.reshape(-1, 1)).bool(),
+                           others_mask.bool()], dim=1).unsqueeze(1)
+        ctx = self.attn(e_self.unsqueeze(1), entities, valid)[:, 0]
+        return _split(self.head(ctx))
+
+
 def squashed_sample(mu: torch.Tensor, log_std: torch.Tensor, deterministic: bool = False):
     """tanh-squashed Gaussian: action in (-1, 1) and its log-probability (summed over the 2 dims)."""
     if deterministic:

@@ -1,0 +1,210 @@
+"""`swarm-eval`: score a policy on a world with the metrics of SPEC.md, through onnxruntime.
+
+    swarm-eval --policy policies/pretrained/acmasac --world world5 --episodes 100 --seed 0 \
+               --json out.json --plot out.png [--p-drop 0.2 --drop-mode mask|hold]
+
+The policy is an exported folder (what flies is what is scored) or a swarm-train checkpoint.
+Actions are deterministic; evaluation seeds come from their own base, apart from the training
+seeds. Each of N env slots contributes exactly its first episode, so long episodes count as
+much as short ones."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sim import rng
+from sim.contract import FOLLOWER, LEADER, unscale_action
+from sim.env import BatchedSwarmEnv
+from sim.metrics import EpisodeCollector
+from sim.policy_runtime import OnnxSwarmPolicy
+from sim.recorder import TrajectoryRecorder
+
+EVAL_SEED_BASE = 0x5EED_E7A1  # evaluation slot seeds hash (base + seed, slot); training hashes (run seed, stage, slot)
+
+
+def eval_seeds(seed: int, n: int) -> np.ndarray:
+    """Slot seeds of an evaluation: a pure function of (seed, slot), disjoint in form from training's."""
+    return rng.derive_seed(np.uint64(EVAL_SEED_BASE + seed), np.arange(n, dtype=np.uint64))
+
+
+class TorchSwarmPolicy:
+    """A training checkpoint answering the same calls as OnnxSwarmPolicy (for comparisons)."""
+
+    def __init__(self, checkpoint: str | Path) -> None:
+        import torch
+
+        from policies.export import FollowerPolicyGraph, LeaderPolicyGraph, learner_from_checkpoint
+
+        learner, _ = learner_from_checkpoint(checkpoint)
+        self._torch = torch
+        self.profile = learner.cfg.profile
+        self._lead = LeaderPolicyGraph(learner.leader).eval()
+        self._fol = FollowerPolicyGraph(learner.follower).eval()
+
+    def leader_action(self, zl, zf, fm):
+        t = self._torch
+        with t.no_grad():
+            return self._lead(t.as_tensor(zl, dtype=t.float32), t.as_tensor(zf, dtype=t.float32), t.as_tensor(fm, dtype=t.bool)).numpy()
+
+    def follower_action(self, zs, zl, zo, om, lv):
+        t = self._torch
+        with t.no_grad():
+            return self._fol(*(t.as_tensor(x, dtype=t.float32) for x in (zs, zl, zo)), t.as_tensor(om, dtype=t.bool),
+                             t.as_tensor(lv, dtype=t.bool)).numpy()
+
+    act_batch = OnnxSwarmPolicy.act_batch
+
+
+def load_policy(path: str | Path):
+    p = Path(path)
+    return TorchSwarmPolicy(p) if p.is_file() else OnnxSwarmPolicy(p)
+
+
+class PacketDropout:
+    """Each agent misses each teammate's update with probability p per step (SPEC.md Robustness).
+
+    mode "mask": a missed teammate is masked for that step; "hold": its last received value is used
+    (masked until a first value arrives)."""
+
+    def __init__(self, p: float, mode: str, num_envs: int, max_followers: int, seed: int) -> None:
+        if not 0.0 <= p <= 1.0:
+            raise ValueError(f"--p-drop must be in [0, 1], got {p}")
+        if mode not in ("mask", "hold"):
+            raise ValueError(f"--drop-mode must be 'mask' or 'hold', got {mode!r}")
+        self.p, self.mode = p, mode
+        self.rng = np.random.default_rng(seed)
+        E, F = num_envs, max_followers
+        self.heard = np.zeros((E, 1 + F, 1 + F), bool)  # receiver, sender: received at least once this episode
+        self.last: np.ndarray | None = None  # (E, receiver, sender, D)
+
+    def reset_slots(self, which: np.ndarray) -> None:
+        self.heard[which] = False
+
+    def act(self, policy, zl: np.ndarray, zf: np.ndarray, fm: np.ndarray) -> np.ndarray:
+        E, F, D = zf.shape
+        if self.p == 0:
+            return policy.act_batch(zl, zf, fm)
+        got = self.rng.random((E, 1 + F, 1 + F)) >= self.p  # this step's deliveries
+        if self.mode == "mask":
+            return policy.act_batch(zl, zf, fm, leader_view_mask=got[:, 0, 1:], follower_view_mask=got[:, 1:, 1:],
+                                    follower_leader_valid=got[:, 1:, 0])
+        z_all = np.concatenate([zl[:, None], zf], axis=1)  # sender's own observation
+        if self.last is None:
+            self.last = np.zeros((E, 1 + F, 1 + F, D), np.float32)
+        self.last = np.where(got[..., None], z_all[:, None], self.last)
+        self.heard |= got
+        out = np.zeros((E, 1 + F, 2), np.float32)
+        view_l = self.last[:, 0, 1:]
+        out[:, 0] = policy.leader_action(zl, view_l, fm & self.heard[:, 0, 1:])
+        for i in np.flatnonzero(fm.any(axis=0)):  # per follower slot (<= max followers), batched over episodes
+            others = [j for j in range(F) if j != i]
+            zo = self.last[:, 1 + i, [1 + j for j in others]]
+            om = fm[:, others] & self.heard[:, 1 + i, [1 + j for j in others]]
+            act = policy.follower_action(zf[:, i], self.last[:, 1 + i, 0], zo, om, self.heard[:, 1 + i, 0])
+            out[:, 1 + i] = np.where(fm[:, i, None], act, 0.0)
+        return out
+
+
+def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, drop_mode: str = "mask",
+             record_slots: int = 2, overrides: dict | None = None, progress: bool = True) -> tuple[dict[str, Any], list]:
+    """Run `episodes` episodes (one per slot) deterministically; returns (summary, trajectories)."""
+    env = BatchedSwarmEnv(world, episodes, autoreset=False, observation_profile=policy.profile, **(overrides or {}))
+    roles = env.roles
+    obs = env.reset(seeds=eval_seeds(seed, episodes))
+    collector = EpisodeCollector(target=episodes, first_per_slot=True)
+    recorder = TrajectoryRecorder(env, slots=range(min(record_slots, episodes)))
+    recorder.begin()
+    dropper = PacketDropout(p_drop, drop_mode, episodes, env.max_followers, seed)
+    done = np.zeros(episodes, bool)
+    t0 = last = time.monotonic()
+    for step in range(env.world.episode_steps):
+        phys = dropper.act(policy, *obs)
+        res = env.step(unscale_action(phys, roles))
+        recorder.record(res)
+        if "episode" in res.info:
+            ep = dict(res.info["episode"])
+            ep["done"] = ep["done"] & ~done  # without auto-reset a finished slot keeps reporting
+            collector.add(ep)
+        done |= res.info["done"]
+        obs = (res.obs_leader, res.obs_followers, res.follower_mask)
+        now = time.monotonic()
+        if progress and now - last > 5:
+            rate = (step + 1) / (now - t0)
+            print(f"[eval] {world}: step {step + 1}/{env.world.episode_steps}, {done.sum()}/{episodes} episodes done, "
+                  f"{rate:.0f} steps/s, ETA {(env.world.episode_steps - step - 1) / rate:.0f} s", flush=True)
+            last = now
+        if done.all():
+            break
+    summary = collector.summary()
+    summary.update({"world": world, "seed": seed, "p_drop": p_drop, "drop_mode": drop_mode, "profile": policy.profile,
+                    "eval_seed_base": EVAL_SEED_BASE})
+    return summary, recorder.episodes
+
+
+def format_table(rows: dict[str, dict[str, Any]]) -> str:
+    def ci(s, k):
+        v, c = s.get(k), s.get(k + "_ci")
+        return "-" if v is None else (f"{v:.3f} [{c[0]:.3f}, {c[1]:.3f}]" if c else f"{v:.3f}")
+    head = f"{'world':<8} {'episodes':>8}  {'SR [95% CI]':<24} {'FKR [95% CI]':<24} {'SMT [95% CI]':<28} {'mean success len':>16}"
+    lines = [head, "-" * len(head)]
+    for name, s in rows.items():
+        msl = s.get("mean_success_length")
+        lines.append(f"{name:<8} {s['episodes']:>8}  {ci(s, 'sr'):<24} {ci(s, 'fkr'):<24} {ci(s, 'smt'):<28} "
+                     f"{'-' if msl is None else f'{msl:.1f}':>16}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="swarm-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--policy", required=True, help="exported policy folder (manifest.json) or a swarm-train checkpoint")
+    ap.add_argument("--world", default="world5", help="a world name or TOML path; several comma-separated")
+    ap.add_argument("--episodes", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--p-drop", type=float, default=0.0, help="probability an agent misses a teammate's update per step")
+    ap.add_argument("--drop-mode", default="mask", choices=("mask", "hold"))
+    ap.add_argument("--json", help="write the summary (one world) or {world: summary} (several) here")
+    ap.add_argument("--plot", help="trajectory PNG (one world: this path; several: suffixed per world)")
+    ap.add_argument("--metrics-plot", help="bar chart PNG of SR/FKR/SMT with 95%% CIs (default: next to --plot)")
+    ap.add_argument("--static-obstacles", action="store_true", help="override obstacle_motion = static")
+    args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error("--episodes must be >= 1")
+    policy = load_policy(args.policy)
+    worlds = [w for w in args.world.split(",") if w]
+    overrides = {"obstacle_motion": "static"} if args.static_obstacles else {}
+    results: dict[str, dict[str, Any]] = {}
+    trajectories: dict[str, list] = {}
+    for w in worlds:
+        summary, trajs = evaluate(policy, w, args.episodes, args.seed, args.p_drop, args.drop_mode, overrides=overrides)
+        summary["policy"] = str(args.policy)
+        results[Path(w).stem] = summary
+        trajectories[Path(w).stem] = trajs
+    print(format_table(results))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        doc = results[next(iter(results))] if len(results) == 1 else results
+        Path(args.json).write_text(json.dumps(doc, indent=2))
+    if args.plot or args.metrics_plot:
+        from sim.plotting import plot_episode, plot_metrics
+
+        if args.plot:
+            base = Path(args.plot)
+            for name, trajs in trajectories.items():
+                if trajs:
+                    path = base if len(results) == 1 else base.with_name(f"{base.stem}_{name}{base.suffix}")
+                    plot_episode(trajs[0], path, title=f"{name} seed {trajs[0].seed}: {trajs[0].outcome_name}")
+        mp = Path(args.metrics_plot) if args.metrics_plot else (Path(args.plot).with_name(Path(args.plot).stem + "_metrics.png") if args.plot else None)
+        if mp:
+            plot_metrics(results, mp, title=f"{args.policy} (p_drop={args.p_drop})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
