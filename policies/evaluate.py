@@ -19,19 +19,14 @@ from typing import Any
 
 import numpy as np
 
-from sim import rng
+from sim.seeds import EVAL_SEED_BASE, eval_slot_seeds
 from sim.contract import FOLLOWER, LEADER, unscale_action
 from sim.env import BatchedSwarmEnv
 from sim.metrics import EpisodeCollector
 from sim.policy_runtime import OnnxSwarmPolicy
 from sim.recorder import TrajectoryRecorder
 
-EVAL_SEED_BASE = 0x5EED_E7A1  # evaluation slot seeds hash (base + seed, slot); training hashes (run seed, stage, slot)
-
-
-def eval_seeds(seed: int, n: int) -> np.ndarray:
-    """Slot seeds of an evaluation: a pure function of (seed, slot), disjoint in form from training's."""
-    return rng.derive_seed(np.uint64(EVAL_SEED_BASE + seed), np.arange(n, dtype=np.uint64))
+eval_seeds = eval_slot_seeds
 
 
 class TorchSwarmPolicy:
