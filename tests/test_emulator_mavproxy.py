@@ -89,8 +89,12 @@ def test_mavproxy_sets_guided_and_a_parameter(emulator, tmp_path):
         assert emulator.vehicle_state(0)["mode"] == "GUIDED"
         mp.expect("Received", timeout=25.0)
         mp.send("param set GUID_TIMEOUT 2.5")
+        end = time.monotonic() + 5
+        while emulator.sessions[0].vehicle.params["GUID_TIMEOUT"] != pytest.approx(2.5):
+            assert time.monotonic() < end, "PARAM_SET never arrived"
+            time.sleep(0.05)
+        time.sleep(0.3)  # the PARAM_VALUE echo reaches MAVProxy's table
         mp.send("param show GUID_TIMEOUT")
         mp.expect("GUID_TIMEOUT     2.5")
-        assert emulator.sessions[0].vehicle.params["GUID_TIMEOUT"] == pytest.approx(2.5)
     finally:
         mp.close()

@@ -110,8 +110,8 @@ class VehicleSession:
         for lk in self.links:
             lk.send(lk.mav.statustext_encode(severity, text[:50].encode()))
 
-    def flush(self) -> None:
-        """Send what a state change owes: queued STATUSTEXT and an immediate heartbeat."""
+    def send_owed(self) -> None:
+        """Queue what a state change owes: queued STATUSTEXT and an immediate heartbeat."""
         veh = self.vehicle
         while veh.texts:
             self.send_text(*veh.texts.pop(0))
@@ -271,7 +271,9 @@ class Emulator:
                 self._dispatch(sess, link, msg)
             except Exception:  # hostile values must never take the emulator down
                 link.counters.rejected += 1
-        sess.flush()
+        sess.send_owed()
+        for lk in sess.links:
+            lk.flush()
 
     def _dispatch(self, sess: VehicleSession, link: Link, m) -> None:
         kind = m.get_type()
@@ -377,7 +379,9 @@ class Emulator:
                 snap = sess.snapshot()
                 for name in due:
                     sess.send_named(name, None, snap)
-            sess.flush()
+            sess.send_owed()
+            for lk in sess.links:
+                lk.flush()
         if now_wall >= self._next_signing_refresh:
             self._next_signing_refresh = now_wall + SIGNING_REFRESH_S
             for sess in self.sessions:

@@ -173,13 +173,14 @@ class StreamSchedule:
         return -1 if p is None else int(round(p * 1e6))
 
     def due(self, now: float) -> list[str]:
-        """Names due at `now`; each is rescheduled one period on (re-anchored when far behind, never bursting)."""
+        """Names due at `now`, at most one each; a stream a period behind catches up on the next wakes, one
+        further behind is re-anchored (a stalled loop never answers with a burst)."""
         out = []
         for name, t in self.next_due.items():
-            if now >= t:
+            if now >= t - 1e-9:  # the tolerance keeps float drift from pushing a send to the next tick
                 out.append(name)
                 p = self.period[name]
                 t += p
-                self.next_due[name] = t if t > now - p else now + p
+                self.next_due[name] = t if t > now - 2 * p else now + p
         return out
 

@@ -15,6 +15,7 @@ from sim.emulator.signing import SigningPolicy, signing_timestamp
 MAX_DATAGRAM = 65_535
 MAX_PEERS = 8  # replies go to at most this many recent senders; a flood of spoofed sources cannot grow it
 MAX_READS_PER_WAKE = 256
+MAX_BATCH_BYTES = 1200  # one datagram stays under a typical path MTU
 
 
 @dataclass
@@ -27,7 +28,7 @@ class LinkCounters:
     signature_rejected: int = 0  # unsigned (when not allowed) or badly signed
     wrong_target: int = 0
     rejected: int = 0  # decoded but refused: NaN / out-of-range values, unsupported setpoint masks
-    sent: int = 0
+    sent: int = 0  # frames (several may share a datagram)
     send_errors: int = 0
 
     @property
@@ -51,6 +52,8 @@ class Link:
         self.port = self.sock.getsockname()[1]
         self.peers: OrderedDict[tuple[str, int], None] = OrderedDict()
         self.counters = LinkCounters()
+        self._pending: list[bytes] = []
+        self._pending_len = 0
         self.mav = mavlink.MAVLink(self, srcSystem=sysid, srcComponent=AUTOPILOT_COMPONENT)
         self.mav.robust_parsing = True
         self.signing = signing
@@ -60,17 +63,31 @@ class Link:
     def fileno(self) -> int:
         return self.sock.fileno()
 
-    # pymavlink calls write() from mav.send(): fan the frame out to the target and every known peer
+    # pymavlink calls write() from mav.send(): frames queue up and flush() sends them, several to a datagram as
+    # PX4 does, which cuts the system calls (the dominant cost at 50 vehicles x 50 Hz) by about three
     def write(self, buf: bytes) -> None:
+        if self._pending_len + len(buf) > MAX_BATCH_BYTES:
+            self.flush()
+        self._pending.append(buf)
+        self._pending_len += len(buf)
+
+    def flush(self) -> None:
+        """Send the queued frames to the target and every known peer."""
+        if not self._pending:
+            return
+        data = b"".join(self._pending)
+        n = len(self._pending)
+        self._pending.clear()
+        self._pending_len = 0
         dests = list(self.peers)
         if self.target is not None and self.target not in self.peers:
             dests.append(self.target)
         for addr in dests:
             try:
-                self.sock.sendto(buf, addr)
-                self.counters.sent += 1
+                self.sock.sendto(data, addr)
+                self.counters.sent += n
             except OSError:  # nobody listening, buffer full: UDP drops, so do we
-                self.counters.send_errors += 1
+                self.counters.send_errors += n
 
     def send(self, msg) -> None:
         self.mav.send(msg)
@@ -130,4 +147,5 @@ class Link:
         return good
 
     def close(self) -> None:
+        self.flush()
         self.sock.close()
