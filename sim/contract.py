@@ -157,6 +157,12 @@ def ned_velocity_to_world(v_north, v_east):
     return np.hypot(v_north, v_east), np.arctan2(v_north, v_east)
 
 
+def body_to_ned(forward, right, yaw_ned):
+    """A body-frame (FRD) horizontal vector -> (north, east) at NED yaw `yaw_ned`."""
+    c, s = np.cos(yaw_ned), np.sin(yaw_ned)
+    return forward * c - right * s, forward * s + right * c
+
+
 def turn_rate_to_ned(omega):
     """World turn rate (CCW positive) -> NED yaw rate (clockwise positive)."""
     return -omega

@@ -24,6 +24,7 @@ class ConfigError(ValueError):
 
 
 Range = tuple[float, float]
+MAX_FOLLOWERS = 64  # the largest follower count a world may declare
 
 
 @dataclass(frozen=True)
@@ -75,7 +76,7 @@ class WorldConfig:
 
 _FIELDS = {f.name: f for f in dataclasses.fields(WorldConfig) if f.name != "source"}
 _CHOICES = {"observation_profile": PROFILES, "obstacle_motion": ("dynamic", "static"), "follower_spawn": ("near", "far")}
-_INT_BOUNDS = {"followers": (1, 64), "obstacles": (0, 64), "max_followers": (1, 64), "max_obstacles": (0, 64), "episode_steps": (1, 1_000_000)}
+_INT_BOUNDS = {"followers": (1, MAX_FOLLOWERS), "obstacles": (0, 64), "max_followers": (1, 64), "max_obstacles": (0, 64), "episode_steps": (1, 1_000_000)}
 _FLOAT_BOUNDS = {"noise_std": (0.0, 100.0), "obstacle_goal_clearance": (0.0, 1000.0), "obstacle_vehicle_clearance": (0.0, 1000.0),
                  "follower_edge_clearance": (0.0, 300.0), "follower_separation": (0.0, 100.0)}
 _AREA = {"x": (0.0, AIRSPACE_X), "y": (0.0, AIRSPACE_Y)}

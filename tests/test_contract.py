@@ -157,3 +157,12 @@ def test_leader_and_follower_observations():
     assert c.obs_fields(LEADER, "paper") == c.LEADER_OBS_FIELDS
     with pytest.raises(ValueError, match="unknown observation profile"):
         c.obs_dim("full")
+
+
+def test_body_to_ned_rotates_by_yaw():
+    from sim.contract import body_to_ned
+
+    n, e = body_to_ned(1.0, 0.0, np.pi / 2)  # facing east: forward is east
+    assert abs(n) < 1e-12 and abs(e - 1.0) < 1e-12
+    n, e = body_to_ned(0.0, 1.0, 0.0)  # facing north: right is east
+    assert abs(n) < 1e-12 and abs(e - 1.0) < 1e-12

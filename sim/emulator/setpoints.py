@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.contract import (
+    body_to_ned,
     limits_for,
     ned_velocity_to_world,
     turn_rate_from_ned,
@@ -91,8 +92,7 @@ def decode_setpoint(msg, yaw_ned_now: float, altitude_now: float) -> Setpoint:
     if sp_yaw_mode == "absolute" and not (_finite(yaw) and abs(yaw) <= MAX_ABS_YAW):
         raise SetpointRejected("yaw not finite or out of range")
     if frame in BODY_FRAMES:  # body forward/right -> north/east
-        c, s = math.cos(yaw_ned_now), math.sin(yaw_ned_now)
-        hx, hy = hx * c - hy * s, hx * s + hy * c
+        hx, hy = (float(v) for v in body_to_ned(hx, hy, yaw_ned_now))
     magnitude, direction = ned_velocity_to_world(hx, hy)
     sp = Setpoint(kind="velocity" if use_vel else "acceleration", direction=float(direction),
                   yaw_mode=sp_yaw_mode, yaw_rate_ned=yaw_rate if sp_yaw_mode == "rate" else 0.0,

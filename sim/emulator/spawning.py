@@ -12,9 +12,9 @@ import numpy as np
 
 from sim.contract import FOLLOWER, LEADER
 from sim.scenario import spawn
-from sim.worlds import _INT_BOUNDS, WorldConfig, load_world
+from sim.worlds import MAX_FOLLOWERS, WorldConfig, load_world
 
-MAX_WORLD_FOLLOWERS = _INT_BOUNDS["followers"][1]  # the world format's own bound, read rather than restated
+MAX_WORLD_FOLLOWERS = MAX_FOLLOWERS
 
 
 @dataclass
