@@ -2,9 +2,10 @@
 
 Usage: python benchmarks/sim_throughput.py [--world world5] [--envs 1 64 256 1024 4096] [--seconds 2]
 Prints one line per measurement; the last line is one JSON object with `steps_per_s` (E -> env-steps/s),
-`loop_steps_per_s` and `ratio_vs_loop_at_256`. Random actions, auto-reset on. Before timing, the loop
-version is checked against the batched env on the same states (noise off), so the two are the same
-step: dynamics, obstacle motion, events, rewards and observations."""
+`loop_steps_per_s` and `ratio_vs_loop_at_256` (wall clock), and the same per CPU-second of this process
+(`cpu_steps_per_s`, ...), which other jobs on shared cores disturb less. Random actions, auto-reset on.
+Before timing, the loop version is checked against the batched env on the same states (noise off), so
+the two are the same step: dynamics, obstacle motion, events, rewards and observations."""
 
 from __future__ import annotations
 
@@ -175,31 +176,34 @@ def check_loop_matches_batched(world: str, steps: int = 40, E: int = 8) -> None:
             break
 
 
-def time_batched(world: str, E: int, seconds: float) -> float:
+def _rate(step, E: int, seconds: float, windows: int = 3) -> tuple[float, float]:
+    """Best (wall-clock, CPU-time) env-steps/s over a few windows. The CPU-time rate counts only
+    this process's time, so it stays comparable when other jobs share the cores."""
+    best_wall = best_cpu = 0.0
+    for _ in range(windows):
+        n, t0, c0 = 0, time.perf_counter(), time.process_time()
+        while time.perf_counter() - t0 < seconds / windows:
+            step(n)
+            n += 1
+        best_wall = max(best_wall, n * E / (time.perf_counter() - t0))
+        best_cpu = max(best_cpu, n * E / max(time.process_time() - c0, 1e-9))
+    return best_wall, best_cpu
+
+
+def time_batched(world: str, E: int, seconds: float) -> tuple[float, float]:
     env = BatchedSwarmEnv(world, E)
     env.reset(seed=0)
     acts = np.random.default_rng(0).uniform(-1, 1, (64, E, 1 + env.max_followers, 2))
     for k in range(20):  # warm-up: first auto-resets, caches
         env.step(acts[k % 64])
-    best = 0.0
-    for _ in range(3):  # best of three windows: the machine is shared
-        n, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds / 3:
-            env.step(acts[n % 64])
-            n += 1
-        best = max(best, n * E / (time.perf_counter() - t0))
-    return best
+    return _rate(lambda n: env.step(acts[n % 64]), E, seconds)
 
 
-def time_loop(world: str, E: int, seconds: float) -> float:
+def time_loop(world: str, E: int, seconds: float) -> tuple[float, float]:
     env = LoopSwarmEnv(world, E)
     acts = np.random.default_rng(0).uniform(-1, 1, (16, E, 1 + env.F, 2)).tolist()
     env.step(acts[0])
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        env.step(acts[n % 16])
-        n += 1
-    return n * E / (time.perf_counter() - t0)
+    return _rate(lambda n: env.step(acts[n % 16]), E, seconds, windows=1)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -211,16 +215,18 @@ def main(argv: list[str] | None = None) -> int:
 
     check_loop_matches_batched(args.world)
     print(f"loop version checked against the batched env on {args.world}: same rewards and observations")
-    rates = {}
+    rates, cpu = {}, {}
     for E in args.envs:
-        rates[E] = time_batched(args.world, E, args.seconds)
-        print(f"batched  E={E:5d}: {rates[E]:12,.0f} env-steps/s")
-    loop = time_loop(args.world, 256, args.seconds)
-    print(f"loop     E=  256: {loop:12,.0f} env-steps/s")
-    at256 = rates.get(256, time_batched(args.world, 256, args.seconds))
+        rates[E], cpu[E] = time_batched(args.world, E, args.seconds)
+        print(f"batched  E={E:5d}: {rates[E]:12,.0f} env-steps/s  ({cpu[E]:12,.0f} per CPU-second)")
+    loop, loop_cpu = time_loop(args.world, 256, args.seconds)
+    print(f"loop     E=  256: {loop:12,.0f} env-steps/s  ({loop_cpu:12,.0f} per CPU-second)")
+    if 256 not in rates:
+        rates[256], cpu[256] = time_batched(args.world, 256, args.seconds)
     result = {"world": args.world, "steps_per_s": {str(E): round(r) for E, r in rates.items()},
-              "loop_steps_per_s": round(loop), "ratio_vs_loop_at_256": round(at256 / loop, 2),
-              "best_steps_per_s_at_ge_256": round(max(r for E, r in rates.items() if E >= 256)) if any(E >= 256 for E in rates) else None}
+              "loop_steps_per_s": round(loop), "ratio_vs_loop_at_256": round(rates[256] / loop, 2),
+              "cpu_steps_per_s": {str(E): round(r) for E, r in cpu.items()}, "loop_cpu_steps_per_s": round(loop_cpu),
+              "cpu_ratio_vs_loop_at_256": round(cpu[256] / loop_cpu, 2)}
     print(json.dumps(result))
     return 0
 
