@@ -1,0 +1,258 @@
+"""The MAVLink link to one flight controller: transport, heartbeat out, telemetry in, commands with ACK and retry.
+
+pymavlink's mavutil does the transport (URLs as users write them: udpin:0.0.0.0:14540, udpout:HOST:PORT,
+tcp:HOST:PORT, serial:/dev/ttyUSB0:57600, and MAVSDK's udpin:// forms); its file descriptor is watched by the
+asyncio loop (add_reader), so a read never blocks the control loop and a state message is handled the moment
+it arrives."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+os.environ["MAVLINK20"] = "1"  # MAVLink 2 framing (MAVLINK.md); pymavlink reads this at import
+
+from pymavlink import mavutil  # noqa: E402
+
+from sim.emulator.signing import load_key  # noqa: E402  (one key-file format for the emulator and the agent)
+from swarm_bridge.modes import AutopilotFamily  # noqa: E402
+from swarm_bridge.setpoints import Setpoint  # noqa: E402
+from swarm_bridge.telemetry import VehicleState  # noqa: E402
+
+mavlink = mavutil.mavlink
+AUTOPILOT_COMPONENT = 1
+ONBOARD_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+RESULT_ACCEPTED, RESULT_TEMPORARILY_REJECTED, RESULT_IN_PROGRESS = 0, 1, 5
+RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED", 5: "IN_PROGRESS",
+                6: "CANCELLED"}
+HANDLERS = {"HEARTBEAT": "on_heartbeat", "SYS_STATUS": "on_sys_status", "EXTENDED_SYS_STATE": "on_extended_sys_state",
+            "LOCAL_POSITION_NED": "on_local_position", "ATTITUDE": "on_attitude",
+            "GLOBAL_POSITION_INT": "on_global_position", "OBSTACLE_DISTANCE": "on_obstacle_distance",
+            "DISTANCE_SENSOR": "on_distance_sensor"}
+MAX_MESSAGES_PER_WAKE = 512  # a flood cannot starve the loop
+
+
+class LinkError(RuntimeError):
+    """The link cannot do what was asked (bad URL, no heartbeat, a command refused); the message says what."""
+
+
+def normalise_url(url: str) -> tuple[str, int | None]:
+    """A user's connection URL -> (mavutil device string, baud or None)."""
+    u = url.strip()
+    for scheme in ("udpin", "udpout", "udp", "tcpin", "tcpout", "tcp", "serial"):
+        if u.startswith(scheme + "://"):
+            u = scheme + ":" + u[len(scheme) + 3:]
+            break
+    if u.startswith("tcpout:"):
+        u = "tcp:" + u[len("tcpout:"):]
+    if u.startswith("serial:"):
+        dev, _, baud = u[len("serial:"):].rpartition(":")
+        if not dev or not baud.isdigit():
+            raise LinkError(f"serial URL {url!r}: expected serial:/dev/ttyUSB0:57600")
+        return dev, int(baud)
+    scheme, _, rest = u.partition(":")
+    if scheme not in ("udpin", "udpout", "udp", "tcpin", "tcp") or rest.count(":") != 1:
+        raise LinkError(f"connection URL {url!r}: expected udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, "
+                        "tcpin:HOST:PORT or serial:DEVICE:BAUD")
+    host, _, port = rest.partition(":")
+    if not port.isdigit() or not 0 < int(port) < 65536:
+        raise LinkError(f"connection URL {url!r}: port {port!r} is not a port number")
+    return u, None
+
+
+@dataclass
+class SigningConfig:
+    """MAVLink 2 signing of the link: key file, and whether unsigned frames from the vehicle are accepted."""
+
+    key_file: str
+    allow_unsigned: bool = False
+
+
+@dataclass
+class LinkCounters:
+    received: int = 0
+    bad_data: int = 0  # undecodable frames, bad CRC or signature
+    foreign: int = 0  # messages from other systems or components
+    sent_setpoints: int = 0
+    commands: int = 0
+    command_retries: int = 0
+
+
+class MavLink:
+    """One vehicle's MAVLink connection, driven by the running asyncio loop."""
+
+    def __init__(self, url: str, target_system: int | None = None, source_system: int = 245,
+                 source_component: int = ONBOARD_COMPONENT, signing: SigningConfig | None = None,
+                 heartbeat_period_s: float = 1.0):
+        self.url = url
+        self.device, self.baud = normalise_url(url)
+        self.target_system = target_system
+        self.source_system, self.source_component = source_system, source_component
+        self.signing = signing
+        self.heartbeat_period_s = heartbeat_period_s
+        self.state = VehicleState()
+        self.counters = LinkCounters()
+        self.last_rx_wall = -math.inf  # monotonic time of the last message from the vehicle
+        self.on_local_position: Callable[[float], None] | None = None  # called with the arrival perf_counter
+        self.on_text: Callable[[int, str], None] | None = None
+        self._acks: dict[int, asyncio.Future] = {}
+        self._heartbeat_seen: asyncio.Event | None = None
+        self._conn = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._hb_task: asyncio.Task | None = None
+
+    # ---- lifecycle --------------------------------------------------------------------------------------------
+    async def open(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._heartbeat_seen = asyncio.Event()
+        kw = {"baud": self.baud} if self.baud else {}
+        try:
+            self._conn = mavutil.mavlink_connection(self.device, source_system=self.source_system,
+                                                    source_component=self.source_component, autoreconnect=True, **kw)
+        except OSError as exc:
+            raise LinkError(f"cannot open {self.url}: {exc}") from exc
+        if self.signing is not None:
+            allow = (lambda m, msg_id: True) if self.signing.allow_unsigned else None
+            self._conn.setup_signing(load_key(self.signing.key_file), sign_outgoing=True, allow_unsigned_callback=allow)
+        fd = getattr(self._conn, "fd", None)
+        if fd is None:
+            raise LinkError(f"{self.url}: this transport has no file descriptor to watch")
+        self._loop.add_reader(fd, self._on_readable)
+        self._send_heartbeat()  # udpout peers learn our address from the first valid frame
+        self._hb_task = asyncio.create_task(self._heartbeats())
+
+    def close(self) -> None:
+        if self._hb_task is not None:
+            self._hb_task.cancel()
+            self._hb_task = None
+        if self._conn is not None:
+            fd = getattr(self._conn, "fd", None)
+            if self._loop is not None and fd is not None:
+                try:
+                    self._loop.remove_reader(fd)
+                except (ValueError, OSError):
+                    pass
+            self._conn.close()
+            self._conn = None
+        for fut in self._acks.values():
+            if not fut.done():
+                fut.cancel()
+
+    async def _heartbeats(self) -> None:
+        while True:
+            await asyncio.sleep(self.heartbeat_period_s)
+            self._send_heartbeat()
+
+    def _send_heartbeat(self) -> None:
+        if self._conn is not None:
+            self._conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                          mavlink.MAV_STATE_ACTIVE)
+
+    # ---- inbound ----------------------------------------------------------------------------------------------
+    def _on_readable(self) -> None:
+        conn = self._conn
+        for _ in range(MAX_MESSAGES_PER_WAKE):
+            try:
+                msg = conn.recv_msg()
+            except OSError:
+                break  # a TCP peer gone: autoreconnect retries on the next read
+            if msg is None:
+                break
+            self._handle(msg, time.perf_counter())
+
+    def _handle(self, msg, arrived: float) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            self.counters.bad_data += 1
+            return
+        src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if self.target_system is None and kind == "HEARTBEAT" and comp == AUTOPILOT_COMPONENT \
+                and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+            self.target_system = src  # the first autopilot we hear is the one we fly
+        if src != self.target_system or comp != AUTOPILOT_COMPONENT:
+            self.counters.foreign += 1
+            return
+        self.counters.received += 1
+        self.last_rx_wall = time.monotonic()
+        handler = HANDLERS.get(kind)
+        if handler is not None:
+            try:
+                getattr(self.state, handler)(msg)
+            except ValueError as exc:  # e.g. an autopilot family the agent does not know
+                raise LinkError(str(exc)) from exc
+            if kind == "HEARTBEAT":
+                self.state.sysid = src
+                self._heartbeat_seen.set()
+            elif kind == "LOCAL_POSITION_NED" and self.on_local_position is not None:
+                self.on_local_position(arrived)
+        elif kind == "COMMAND_ACK":
+            fut = self._acks.get(msg.command)
+            if fut is not None and not fut.done() and msg.result != RESULT_IN_PROGRESS:
+                fut.set_result(int(msg.result))
+        elif kind == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
+            self.state.texts.append((msg.severity, text))
+            if self.on_text is not None:
+                self.on_text(msg.severity, text)
+
+    async def wait_heartbeat(self, timeout_s: float) -> None:
+        try:
+            await asyncio.wait_for(self._heartbeat_seen.wait(), timeout_s)
+        except asyncio.TimeoutError:
+            raise LinkError(f"no autopilot heartbeat on {self.url} within {timeout_s:.0f} s") from None
+
+    @property
+    def family(self) -> AutopilotFamily:
+        if self.state.family is None:
+            raise LinkError("autopilot family unknown before the first heartbeat")
+        return self.state.family
+
+    # ---- outbound ---------------------------------------------------------------------------------------------
+    async def command(self, command: int, *params: float, timeout_s: float = 1.0, retries: int = 3) -> int:
+        """COMMAND_LONG with up to `retries` resends (confirmation counts up) until an ACK; returns the MAV_RESULT.
+        TEMPORARILY_REJECTED is retried too. Raises LinkError when nothing answers."""
+        if self.target_system is None or self._conn is None:
+            raise LinkError("no vehicle to command yet")
+        p = [float(x) for x in params] + [0.0] * (7 - len(params))
+        result = None
+        for attempt in range(retries + 1):
+            fut = self._loop.create_future()
+            self._acks[command] = fut
+            self.counters.commands += 1
+            self.counters.command_retries += attempt > 0
+            self._conn.mav.command_long_send(self.target_system, AUTOPILOT_COMPONENT, command, min(attempt, 255), *p)
+            try:
+                result = await asyncio.wait_for(fut, timeout_s)
+            except asyncio.TimeoutError:
+                continue
+            finally:
+                self._acks.pop(command, None)
+            if result != RESULT_TEMPORARILY_REJECTED:
+                return result
+            await asyncio.sleep(timeout_s / 2)
+        if result is None:
+            raise LinkError(f"command {command} got no COMMAND_ACK after {retries + 1} tries")
+        return result
+
+    async def set_mode(self, mode: str, timeout_s: float = 1.0, retries: int = 3) -> int:
+        """MAV_CMD_DO_SET_MODE for a mode name of the vehicle's family; returns the MAV_RESULT."""
+        return await self.command(mavlink.MAV_CMD_DO_SET_MODE, *self.family.do_set_mode_params(mode),
+                                  timeout_s=timeout_s, retries=retries)
+
+    def send_setpoint(self, sp: Setpoint) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED, now (non-blocking socket write)."""
+        if self._conn is None or self.target_system is None:
+            return
+        t_ms = int(self.state.t_ms or 0) & 0xFFFFFFFF
+        self._conn.mav.set_position_target_local_ned_send(
+            t_ms, self.target_system, AUTOPILOT_COMPONENT, sp.frame, sp.type_mask, 0.0, 0.0, 0.0,
+            sp.vn, sp.ve, sp.vd, sp.an, sp.ae, sp.ad, 0.0, sp.yaw_rate)
+        self.counters.sent_setpoints += 1
+
+    def silent_for(self) -> float:
+        """Wall seconds since the vehicle was last heard."""
+        return time.monotonic() - self.last_rx_wall
