@@ -1,0 +1,196 @@
+"""Agents against the real emulator over loopback UDP, with real Zenoh sessions on 127.0.0.1 and the smoke policy
+through onnxruntime: a swarm takes off, flies the policy and holds at the mission's end; a follower whose leader
+goes quiet holds; a flight controller that goes silent is detected; malformed bus payloads are counted and ignored."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim.emulator import Emulator
+from swarm_bridge.agent import Agent, AgentConfig, State
+from swarm_bridge.bus import GroundStation, obs_key
+from swarm_bridge.payload import HEADER, MAGIC, Mission
+
+POLICY = Path(__file__).parent / "data" / "policy_smoke"
+SPEED = 5.0  # emulated seconds per wall second: takeoff to 3 m and a few seconds of flight in a couple of seconds
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Swarm:
+    """An emulator (in a thread), a ground-station Zenoh hub and one in-process agent per vehicle."""
+
+    def __init__(self, vehicles: int, flavour: str = "px4", setpoint: str = "velocity", world: str = "world5",
+                 **agent_kw):
+        self.emu = Emulator(world=world, vehicles=vehicles, flavour=flavour, bind_base=0, send_base=None, speed=SPEED,
+                            telemetry_hz=20.0, seed=11).start()
+        self.info = self.emu.ready_info
+        hub = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.gs = GroundStation("test", listen=[hub])
+        self.agents = [Agent(AgentConfig(
+            uav_id=i + 1, role=v["role"], connect=f"udpout:127.0.0.1:{v['bind_port']}", policy=str(POLICY),
+            swarm="test", zenoh_listen=[f"tcp/127.0.0.1:{free_tcp_port()}"], zenoh_connect=[hub],
+            altitude=3.0 + i, setpoint=setpoint, **agent_kw)) for i, v in enumerate(self.info["vehicles"])]
+        self.tasks: list[asyncio.Task] = []
+        self.goal = tuple(self.info["goal"])
+
+    def start(self) -> None:
+        self.tasks = [asyncio.create_task(a.run()) for a in self.agents]
+
+    async def wait(self, cond, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not cond():
+            for t in self.tasks:
+                if t.done():
+                    t.result()  # surface a crashed agent
+            assert time.monotonic() < deadline, f"timed out waiting for {what}: {[a.status() for a in self.agents]}"
+            await asyncio.sleep(0.02)
+
+    async def fly(self, emulated_s: float) -> None:
+        """Bring everyone to READY, start the mission, fly emulated_s of episode time."""
+        await self.wait(lambda: all(a.state == State.READY for a in self.agents), 40, "READY")
+        self.gs.publish(Mission(1, "active", self.goal))
+        await self.wait(lambda: all(a.state == State.FLYING for a in self.agents), 10, "FLYING")
+        await self.wait(lambda: self.emu.episode.started, 10, "the episode clock")
+        await self.wait(lambda: self.emu.episode.step * 0.1 >= emulated_s or self.emu.episode.finished,
+                        emulated_s / SPEED * 6 + 10, f"{emulated_s} s of episode")
+
+    async def close(self) -> None:
+        for a in self.agents:
+            a.request_stop()
+        await asyncio.wait_for(asyncio.gather(*self.tasks, return_exceptions=True), 15)
+        self.gs.close()
+        self.emu.stop()
+
+
+@pytest.fixture
+async def swarm_factory():
+    made: list[Swarm] = []
+
+    def make(*args, **kw) -> Swarm:
+        s = Swarm(*args, **kw)
+        made.append(s)
+        s.start()
+        return s
+
+    yield make
+    for s in made:
+        await s.close()
+
+
+@pytest.mark.parametrize("vehicles,flavour,setpoint", [(2, "px4", "velocity"), (3, "ardupilot", "acceleration")])
+async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_factory, vehicles, flavour, setpoint):
+    s = swarm_factory(vehicles, flavour, setpoint)
+    await s.fly(3.0)
+    emu = s.emu
+    # every vehicle flew the setpoint mode at the policy's speeds, at its own held altitude
+    setpoint_mode = "OFFBOARD" if flavour == "px4" else "GUIDED"
+    for i, a in enumerate(s.agents):
+        truth = emu.vehicle_state(i)
+        if not emu.episode.finished:
+            assert truth["mode"] == setpoint_mode and truth["v"] >= 10.0 - 1e-6, truth
+        assert abs(truth["alt"] - (3.0 + i)) < 0.5, truth
+        assert a.policy_ticks >= 20, a.status()  # 3 s at 10 Hz of vehicle time, give or take the start
+        assert a.link.counters.sent_setpoints >= a.policy_ticks
+    # what the vehicles fly is the policy's turn rate (the emulator inverts the setpoint to [u, omega])
+    matches = 0
+    for _ in range(5):
+        acts = [None if a.last_action is None else float(a.last_action[1]) for a in s.agents]
+        flown = [float(w) for w in emu.omega]
+        matches += all(x is not None and abs(x - w) < 1e-3 for x, w in zip(acts, flown))
+        await asyncio.sleep(0.013)
+    assert emu.episode.finished or matches >= 2, (acts, flown)
+    # the tick follows the vehicle clock: about rate_hz ticks per emulated second while flying
+    lead = s.agents[0]
+    span_s = emu.episode.step * 0.1
+    assert lead.policy_ticks == pytest.approx(span_s * 10, rel=0.25, abs=3)
+    # each agent heard every teammate on the bus
+    for a in s.agents:
+        assert set(a.bus.teammates) == {b.cfg.uav_id for b in s.agents} - {a.cfg.uav_id}
+    assert set(s.gs.status) == {a.cfg.uav_id for a in s.agents}
+
+    s.gs.publish(Mission(2, "end", s.goal))
+    await s.wait(lambda: all(a.state == State.HOLDING for a in s.agents), 10, "HOLDING")
+    hold_mode = "HOLD" if flavour == "px4" else "BRAKE"
+    await s.wait(lambda: all(emu.vehicle_state(i)["mode"] == hold_mode for i in range(vehicles)), 5, hold_mode)
+    sent = [a.link.counters.sent_setpoints for a in s.agents]
+    await asyncio.sleep(0.5)
+    assert [a.link.counters.sent_setpoints for a in s.agents] == sent  # holding: no more setpoints
+    await s.wait(lambda: all(emu.vehicle_state(i)["v"] < 1.0 for i in range(vehicles)), 10, "the vehicles to stop")
+    for a in s.agents:
+        path = [to for _, _, to, _ in a.transitions]
+        expected = ["wait_health", "arming", "taking_off"] + (["prestream"] if flavour == "px4" else []) + \
+            ["ready", "engaging", "flying", "holding"]
+        assert path[:len(expected)] == expected
+        assert s.gs.status[a.cfg.uav_id]["state"] == "holding"
+
+
+async def test_malformed_bus_payloads_are_counted_and_ignored(swarm_factory):
+    s = swarm_factory(2)
+    await s.fly(1.0)
+    leader, follower = s.agents
+    before = follower.policy_ticks
+    good_header = HEADER.pack(MAGIC, 1, 0, 1, 0, 10**6, 0, 9)
+    junk = {
+        "short": b"\x00\x01",
+        "magic": b"XX" + good_header[2:] + bytes(36),
+        "version": HEADER.pack(MAGIC, 2, 0, 1, 0, 10**6, 0, 9) + bytes(36),
+        "length": good_header + bytes(7),
+        "dim": HEADER.pack(MAGIC, 1, 0, 1, 0, 10**6, 0, 3) + bytes(12),
+        "not_finite": good_header + np.full(9, np.nan, "<f4").tobytes(),
+        "id_mismatch": good_header + bytes(36),  # claims id 1 on uav 7's key
+    }
+    for reason, data in junk.items():
+        key = obs_key("test", 7 if reason == "id_mismatch" else 1)
+        s.gs.put_raw(key, data)
+    s.gs.put_raw("swarm/test/mission", b"{not json")
+    await s.wait(lambda: sum(follower.bus.counters()["dropped"].values()) >= len(junk) + 1, 5, "the drops")
+    dropped = follower.bus.counters()["dropped"]
+    for reason in junk:
+        assert dropped.get(reason, 0) >= 1, dropped
+    assert dropped.get("mission_json", 0) >= 1
+    # the leader's genuine samples still arrive and the follower keeps flying the policy
+    await s.wait(lambda: follower.policy_ticks >= before + 10, 10, "more policy ticks")
+    assert follower.state == State.FLYING and leader.state == State.FLYING
+    lead_sample = follower.bus.teammates[1].sample
+    assert np.isfinite(lead_sample.z).all() and lead_sample.z[0] == pytest.approx(s.emu.vehicle_state(0)["x"], abs=5)
+
+
+async def test_follower_holds_when_its_leader_stops_publishing(swarm_factory):
+    s = swarm_factory(2, leader_lost_s=1.0, stale_s=0.3)
+    await s.fly(1.0)
+    leader, follower = s.agents
+    leader.bus.close()  # the leader's bus dies; its vehicle flies on
+    quiet_from_ms = follower.link.state.t_ms
+    await s.wait(lambda: follower.state == State.HOLDING, 10, "the follower to hold")
+    assert follower.reason.startswith("leader lost"), follower.reason
+    held_after_ms = follower.link.state.t_ms - quiet_from_ms
+    assert 900 <= held_after_ms <= 1600, held_after_ms  # leader_lost_s of vehicle time, plus a tick or two
+    await s.wait(lambda: s.emu.vehicle_state(1)["mode"] == "HOLD", 5, "the follower's vehicle in HOLD")
+    assert leader.state == State.FLYING  # only the follower reacts
+
+
+async def test_flight_controller_link_loss_is_detected_and_commanding_stops(swarm_factory):
+    s = swarm_factory(2, link_timeout_s=1.0)
+    await s.fly(1.0)
+    s.emu.stop()  # the emulator, hence every flight controller link, goes silent
+    t0 = time.monotonic()
+    await s.wait(lambda: all(a.state == State.LINK_LOST for a in s.agents), 5, "LINK_LOST")
+    assert time.monotonic() - t0 < 3.0
+    sent = [a.link.counters.sent_setpoints for a in s.agents]
+    await asyncio.sleep(0.5)
+    assert [a.link.counters.sent_setpoints for a in s.agents] == sent
+    await s.wait(lambda: all(s.gs.status.get(a.cfg.uav_id, {}).get("state") == "link_lost" for a in s.agents), 5,
+                 "link_lost on the status key")
+    assert "not commanding" in s.agents[0].reason
