@@ -93,8 +93,16 @@ def test_mavproxy_sets_guided_and_a_parameter(emulator, tmp_path):
         while emulator.sessions[0].vehicle.params["GUID_TIMEOUT"] != pytest.approx(2.5):
             assert time.monotonic() < end, "PARAM_SET never arrived"
             time.sleep(0.05)
-        time.sleep(0.3)  # the PARAM_VALUE echo reaches MAVProxy's table
-        mp.send("param show GUID_TIMEOUT")
-        mp.expect("GUID_TIMEOUT     2.5")
+        # the PARAM_VALUE echo reaches MAVProxy's table a moment later (longer on a loaded machine):
+        # ask again until it shows, within a bound
+        end = time.monotonic() + 15
+        while True:
+            mp.send("param show GUID_TIMEOUT")
+            try:
+                mp.expect("GUID_TIMEOUT     2.5", timeout=1.0)
+                break
+            except AssertionError:
+                if time.monotonic() > end:
+                    raise
     finally:
         mp.close()
