@@ -79,7 +79,10 @@ def _coerce(source: str, table: str, key: str, default: Any, value: Any) -> Any:
             raise ConfigError(f"{where}: expected a list of {kind.__name__}, got {value!r}")
         if key == "worlds":
             for w in value:
-                world_path(w)  # raises a ConfigError naming the unknown world
+                try:
+                    world_path(w)
+                except ConfigError as exc:  # its message names the world; add the file and the key
+                    raise ConfigError(f"{where}: {exc}") from exc
         return tuple(value)
     raise ConfigError(f"{where}: unsupported value {value!r}")
 

@@ -1,0 +1,364 @@
+"""Learner throughput: AC-MASAC gradient updates per second against a plain eager version of the same update.
+
+Usage: python benchmarks/learner_throughput.py [--seconds 40] [--threads N] [--batch 256]
+
+Paper-sized networks (encoders in -> 256 -> ReLU -> 128, E = 128, 4 heads, dropout 0.1, heads
+128 -> ReLU -> out, twin Q), paper observation profile (obs dim 7), batch 256, 5 followers, batches
+drawn from a StageReplay filled with random but plausible transitions. Variants:
+
+- ours fp32 and ours bf16: `policies.acmasac.ACMASAC.update`;
+- ours at stage 1 (1 follower, the faster of the two precisions);
+- baseline: the same update written the way one would first write it (`PlainEagerSAC` below):
+  nn.MultiheadAttention per branch, two separate critic modules called one after the other, Python
+  loops over followers, critic weight gradients computed (and thrown away) in the actor step,
+  batches padded to the global maximum follower count, separate critic calls per actor loss.
+
+Before timing, the baseline is loaded with our weights and checked to compute the same actions and
+Q values (eval mode), so the two really are the same computation. The variants are timed in
+interleaved rounds so that a change of background load hits all of them alike; the ratio measured in
+one run is the figure that matters when the machine is shared. The last line printed is one JSON object."""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a checkout without install
+
+from policies.acmasac import ACMASAC, SACConfig  # noqa: E402
+from policies.features import follower_feature_dim, follower_features, leader_feature_dim, leader_features  # noqa: E402
+from policies.networks import squashed_sample  # noqa: E402
+from policies.replay import StageReplay  # noqa: E402
+
+PROFILE, OBS_DIM, MAX_F, EMBED, HEADS, DROPOUT = "paper", 7, 5, 128, 4, 0.1
+
+
+# ---------------------------------------------------------------------------------------------
+# The plain eager baseline
+# ---------------------------------------------------------------------------------------------
+def mlp(n_in: int, n_hidden: int, n_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(n_in, n_hidden), nn.ReLU(), nn.Linear(n_hidden, n_out))
+
+
+class PlainLeaderActor(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.enc_leader = mlp(leader_feature_dim(PROFILE), 256, EMBED)
+        self.enc_follower = mlp(follower_feature_dim(PROFILE), 256, EMBED)
+        self.attn = nn.MultiheadAttention(EMBED, HEADS, dropout=DROPOUT, batch_first=True)
+        self.head = mlp(EMBED, 128, 4)
+
+    def forward(self, zl, zf, fm):
+        e_l = self.enc_leader(leader_features(zl)).unsqueeze(1)
+        e_f = self.enc_follower(follower_features(zf))
+        keys = torch.cat([e_l, e_f], dim=1)
+        pad = ~torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1)
+        ctx, _ = self.attn(e_l, keys, keys, key_padding_mask=pad, need_weights=False)
+        out = self.head((e_l + ctx)[:, 0])
+        return out[:, :2], out[:, 2:].clamp(-20, 2)
+
+
+class PlainFollowerActor(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.enc_self = mlp(follower_feature_dim(PROFILE), 256, EMBED)
+        self.enc_leader = mlp(leader_feature_dim(PROFILE), 256, EMBED)
+        self.enc_other = mlp(follower_feature_dim(PROFILE), 256, EMBED)
+        self.attn = nn.MultiheadAttention(EMBED, HEADS, dropout=DROPOUT, batch_first=True)
+        self.head = mlp(EMBED, 128, 4)
+
+    def forward(self, zl, zf, fm):
+        mus, log_stds = [], []
+        e_lead = self.enc_leader(leader_features(zl)).unsqueeze(1)
+        keys = torch.cat([e_lead, self.enc_other(follower_features(zf))], dim=1)
+        for i in range(zf.shape[1]):  # one follower at a time
+            q = self.enc_self(follower_features(zf[:, i])).unsqueeze(1)
+            ok = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).clone()
+            ok[:, 1 + i] = True  # its own token is always a valid key
+            ctx, _ = self.attn(q, keys, keys, key_padding_mask=~ok, need_weights=False)
+            out = self.head((q + ctx)[:, 0])
+            mus.append(out[:, :2])
+            log_stds.append(out[:, 2:].clamp(-20, 2))
+        return torch.stack(mus, 1), torch.stack(log_stds, 1)
+
+
+class PlainCritic(nn.Module):
+    """One Q network (the twins are two of these)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.enc_leader = mlp(leader_feature_dim(PROFILE) + 2, 256, EMBED)
+        self.enc_follower = mlp(follower_feature_dim(PROFILE) + 2, 256, EMBED)
+        self.attn_leader = nn.MultiheadAttention(EMBED, HEADS, dropout=DROPOUT, batch_first=True)
+        self.attn_follower = nn.MultiheadAttention(EMBED, HEADS, dropout=DROPOUT, batch_first=True)
+        self.head_leader = mlp(EMBED + 2, 128, 1)
+        self.head_follower = mlp(EMBED + 2, 128, 1)
+
+    def forward(self, zl, zf, fm, al, af):
+        e_l = self.enc_leader(torch.cat([leader_features(zl), al], -1)).unsqueeze(1)
+        e_f = self.enc_follower(torch.cat([follower_features(zf), af], -1))
+        ents = torch.cat([e_l, e_f], dim=1)
+        ok = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1)
+        ctx, _ = self.attn_leader(e_l, ents, ents, key_padding_mask=~ok, need_weights=False)
+        q_l = self.head_leader(torch.cat([(e_l + ctx)[:, 0], al], -1))[:, 0]
+        q_f = []
+        for j in range(zf.shape[1]):
+            q = e_f[:, j:j + 1]
+            ok_j = ok.clone()
+            ok_j[:, 1 + j] = True
+            ctx, _ = self.attn_follower(q, ents, ents, key_padding_mask=~ok_j, need_weights=False)
+            q_f.append(self.head_follower(torch.cat([(q + ctx)[:, 0], af[:, j]], -1))[:, 0])
+        return q_l, torch.stack(q_f, 1)
+
+
+class PlainEagerSAC:
+    """The same SAC update as ACMASAC.update, written plainly."""
+
+    def __init__(self, cfg: SACConfig) -> None:
+        self.cfg = cfg
+        self.leader, self.follower = PlainLeaderActor(), PlainFollowerActor()
+        self.q1, self.q2 = PlainCritic(), PlainCritic()
+        self.t1, self.t2 = copy.deepcopy(self.q1), copy.deepcopy(self.q2)
+        self.log_alpha = torch.full((2,), math.log(cfg.init_alpha), requires_grad=True)
+        self.actor_params = list(self.leader.parameters()) + list(self.follower.parameters())
+        self.critic_params = list(self.q1.parameters()) + list(self.q2.parameters())
+        self.opt_actor = torch.optim.Adam(self.actor_params, lr=cfg.lr_actor)
+        self.opt_critic = torch.optim.Adam(self.critic_params, lr=cfg.lr_critic)
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha)
+
+    def update(self, b):
+        c = self.cfg
+        fm = b["fm"]
+        fmf = fm.float()
+        n_valid = fmf.sum().clamp(min=1.0)
+        alpha = self.log_alpha.detach().exp()
+        with torch.no_grad():
+            a_l2, lp_l2 = squashed_sample(*self.leader(b["nzl"], b["nzf"], b["nfm"]))
+            a_f2, lp_f2 = squashed_sample(*self.follower(b["nzl"], b["nzf"], b["nfm"]))
+            a_f2 = a_f2 * b["nfm"].unsqueeze(-1)
+            t1_l, t1_f = self.t1(b["nzl"], b["nzf"], b["nfm"], a_l2, a_f2)
+            t2_l, t2_f = self.t2(b["nzl"], b["nzf"], b["nfm"], a_l2, a_f2)
+            not_done = 1.0 - b["term"]
+            y_l = b["rl"] * c.reward_scale_leader + c.gamma * not_done * (torch.min(t1_l, t2_l) - alpha[0] * lp_l2)
+            y_f = b["rf"] * c.reward_scale_follower + c.gamma * not_done.unsqueeze(-1) * (torch.min(t1_f, t2_f) - alpha[1] * lp_f2)
+        q1_l, q1_f = self.q1(b["zl"], b["zf"], fm, b["al"], b["af"])
+        q2_l, q2_f = self.q2(b["zl"], b["zf"], fm, b["al"], b["af"])
+        loss_q_l = ((q1_l - y_l) ** 2).mean() + ((q2_l - y_l) ** 2).mean()
+        loss_q_f = ((((q1_f - y_f) ** 2) * fmf).sum() + (((q2_f - y_f) ** 2) * fmf).sum()) / n_valid
+        self.opt_critic.zero_grad()
+        (loss_q_l + loss_q_f).backward()
+        nn.utils.clip_grad_norm_(self.critic_params, c.grad_clip)
+        self.opt_critic.step()
+
+        a_l, lp_l = squashed_sample(*self.leader(b["zl"], b["zf"], fm))
+        a_f, lp_f = squashed_sample(*self.follower(b["zl"], b["zf"], fm))
+        a_f = a_f * fm.unsqueeze(-1)
+        ql1, _ = self.q1(b["zl"], b["zf"], fm, a_l, b["af"])  # leader's loss: new leader action, replayed followers
+        ql2, _ = self.q2(b["zl"], b["zf"], fm, a_l, b["af"])
+        _, qf1 = self.q1(b["zl"], b["zf"], fm, b["al"], a_f)  # followers' loss: replayed leader, new followers
+        _, qf2 = self.q2(b["zl"], b["zf"], fm, b["al"], a_f)
+        loss_pi_l = (alpha[0] * lp_l - torch.min(ql1, ql2)).mean()
+        loss_pi_f = ((alpha[1] * lp_f - torch.min(qf1, qf2)) * fmf).sum() / n_valid
+        self.opt_actor.zero_grad()
+        (loss_pi_l + loss_pi_f).backward()  # also fills the critics' grads; the critic step zeroes them
+        nn.utils.clip_grad_norm_(self.actor_params, c.grad_clip)
+        self.opt_actor.step()
+
+        ent_l = (lp_l.detach() + c.target_entropy).mean()
+        ent_f = ((lp_f.detach() + c.target_entropy) * fmf).sum() / n_valid
+        loss_alpha = -(self.log_alpha[0] * ent_l + self.log_alpha[1] * ent_f)
+        self.opt_alpha.zero_grad()
+        loss_alpha.backward()
+        self.opt_alpha.step()
+
+        with torch.no_grad():
+            for net, tgt in ((self.q1, self.t1), (self.q2, self.t2)):
+                for p, tp in zip(net.parameters(), tgt.parameters()):
+                    tp.mul_(1 - c.tau).add_(c.tau * p)
+        return {"loss_q_leader": loss_q_l.item(), "loss_pi_leader": loss_pi_l.item()}
+
+    # -- loading our weights, for the equivalence check --------------------------------------
+    def load_from(self, ours: ACMASAC) -> None:
+        with torch.no_grad():
+            for mine, theirs in ((self.leader, ours.leader), (self.follower, ours.follower)):
+                for name in ("enc_leader", "enc_follower", "enc_self", "enc_other", "head"):
+                    if hasattr(mine, name):
+                        getattr(mine, name).load_state_dict(getattr(theirs, name).state_dict())
+                _mha_from(mine.attn, theirs.attn.q.weight, theirs.attn.q.bias, theirs.attn.kv.weight, theirs.attn.kv.bias,
+                          theirs.attn.o.weight, theirs.attn.o.bias)
+            for t, q in enumerate((self.q1, self.q2)):
+                cr = ours.critic
+                for name in ("enc_leader", "enc_follower", "head_leader", "head_follower"):
+                    seq = getattr(q, name)
+                    for lin, twin in zip((seq[0], seq[2]), getattr(cr, name).layers):
+                        lin.weight.copy_(twin.weight[t].T)
+                        lin.bias.copy_(twin.bias[t, 0])
+                for name in ("attn_leader", "attn_follower"):
+                    a = getattr(cr, name)
+                    _mha_from(getattr(q, name), a.q.weight[t].T, a.q.bias[t, 0], a.kv.weight[t].T, a.kv.bias[t, 0],
+                              a.o.weight[t].T, a.o.bias[t, 0])
+            self.t1.load_state_dict(self.q1.state_dict())
+            self.t2.load_state_dict(self.q2.state_dict())
+
+
+def _mha_from(mha: nn.MultiheadAttention, wq, bq, wkv, bkv, wo, bo) -> None:
+    mha.in_proj_weight.copy_(torch.cat([wq, wkv], 0))  # MHA packs [q; k; v]; ours packs q and [k; v]
+    mha.in_proj_bias.copy_(torch.cat([bq, bkv], 0))
+    mha.out_proj.weight.copy_(wo)
+    mha.out_proj.bias.copy_(bo)
+
+
+def check_same_computation(ours: ACMASAC, plain: PlainEagerSAC, b: dict) -> float:
+    """Largest difference between the two implementations' eval-mode outputs on one batch."""
+    plain.load_from(ours)
+    mods = [ours, plain.leader, plain.follower, plain.q1, plain.q2]
+    for m in mods:
+        m.eval()
+    with torch.no_grad():
+        pairs = [(ours.leader(b["zl"], b["zf"], b["fm"]), plain.leader(b["zl"], b["zf"], b["fm"])),
+                 (ours.follower(b["zl"], b["zf"], b["fm"]), plain.follower(b["zl"], b["zf"], b["fm"]))]
+        q_l, q_f = ours.critic(b["zl"], b["zf"], b["fm"], b["al"], b["af"])
+        for t, q in enumerate((plain.q1, plain.q2)):
+            pl, pf = q(b["zl"], b["zf"], b["fm"], b["al"], b["af"])
+            pairs.append(((q_l[t], q_f[t] * b["fm"]), (pl, pf * b["fm"])))
+    for m in mods:
+        m.train()
+    return max(float((x - y).abs().max()) for a, p in pairs for x, y in zip(a, p))
+
+
+# ---------------------------------------------------------------------------------------------
+# Data and timing
+# ---------------------------------------------------------------------------------------------
+def filled_replay(n: int, seed: int = 0) -> StageReplay:
+    """Random but plausible transitions in every stage's sub-buffer: positions in the airspace,
+    speeds and headings in range, goals and leaders nearby, masks mostly valid, actions in (-1, 1)."""
+    rng = np.random.default_rng(seed)
+    rep = StageReplay(5, n, MAX_F, OBS_DIM)
+
+    def obs(shape):
+        z = np.empty(shape + (OBS_DIM,), np.float32)
+        z[..., 0], z[..., 1] = rng.uniform(0, 1000, shape), rng.uniform(0, 1000, shape)
+        z[..., 2], z[..., 3] = rng.uniform(10, 30, shape), rng.uniform(-np.pi, np.pi, shape)
+        z[..., 4], z[..., 5] = z[..., 0] + rng.normal(0, 200, shape), z[..., 1] + rng.normal(0, 200, shape)
+        z[..., 6] = rng.uniform(10, 30, shape)
+        return z
+
+    for stage in range(1, 6):
+        fm = np.zeros((n, MAX_F), bool)
+        fm[:, :stage] = rng.random((n, stage)) < 0.95
+        rep.add(stage, {"zl": obs((n,)), "zf": obs((n, MAX_F)) * fm[..., None], "fm": fm, "al": rng.uniform(-1, 1, (n, 2)),
+                        "af": rng.uniform(-1, 1, (n, MAX_F, 2)) * fm[..., None], "rl": rng.normal(0, 10, n),
+                        "rf": rng.normal(0, 5, (n, MAX_F)) * fm, "nzl": obs((n,)), "nzf": obs((n, MAX_F)) * fm[..., None],
+                        "nfm": fm, "term": (rng.random(n) < 0.02).astype(np.float32)})
+    return rep
+
+
+class Variant:
+    def __init__(self, name: str, update, sample) -> None:
+        self.name, self.update, self.sample = name, update, sample
+        self.n, self.t = 0, 0.0
+
+    def run_for(self, seconds: float) -> None:
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            b = self.sample()  # sampling is part of an update step in training, so it is timed too
+            self.update(b)
+            self.n += 1
+        self.t += time.perf_counter() - t0
+
+    @property
+    def rate(self) -> float:
+        return self.n / self.t if self.t else float("nan")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=40.0, help="timed seconds per variant (split over rounds)")
+    ap.add_argument("--rounds", type=int, default=4)
+    ap.add_argument("--threads", type=int, default=0,
+                    help="torch threads; 0 (default) = the cores not already busy by the 1-min load average, at least 1 "
+                         "(oversubscribed OpenMP threads, measured here, slow every variant several times over)")
+    ap.add_argument("--batch", type=int, default=256)
+    args = ap.parse_args(argv)
+    cores = os.cpu_count() or 1
+    if args.threads <= 0:
+        args.threads = max(1, min(cores, cores - round(os.getloadavg()[0])))
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    rep = filled_replay(4096)
+    gen = torch.Generator().manual_seed(1)
+    base_cfg = SACConfig(profile=PROFILE, batch_size=args.batch)
+
+    ours32 = ACMASAC(base_cfg)
+    ours16 = ACMASAC(SACConfig(**{**base_cfg.to_dict(), "bf16": True}))
+    ours1 = ACMASAC(SACConfig(**{**base_cfg.to_dict(), "bf16": True}))
+    plain = PlainEagerSAC(base_cfg)
+    # stage 5 batches (5 followers); the baseline pads to the global maximum, which at stage 5 is the same 5
+    s5 = lambda: rep.sample(5, args.batch, 5, generator=gen)  # noqa: E731
+    s1_ours = lambda: rep.sample(1, args.batch, 1, generator=gen)  # noqa: E731
+
+    diff = check_same_computation(ours32, plain, s5())
+    print(f"baseline vs ours, eval-mode outputs (actions' mu/log_std, Q_L, Q_F) on one batch: max |diff| = {diff:.2e}")
+    if diff > 1e-4:
+        print("the baseline does not compute what ours does; refusing to compare", file=sys.stderr)
+        return 1
+
+    variants = [Variant("ours fp32", ours32.update, s5), Variant("ours bf16", ours16.update, s5),
+                Variant("plain eager (baseline)", plain.update, s5)]
+    for v in variants:  # warm-up: allocator, oneDNN primitive caches, Adam state creation
+        for _ in range(3):
+            v.update(v.sample())
+    ours32_v, ours16_v, plain_v = variants
+    round_ratios = []
+    for r in range(args.rounds):  # interleaved, so background load changes hit every variant alike
+        before = [(v.n, v.t) for v in variants]
+        for v in variants:
+            v.run_for(args.seconds / args.rounds)
+        rates = [(v.n - n) / (v.t - t) for v, (n, t) in zip(variants, before)]
+        round_ratios.append(max(rates[0], rates[1]) / rates[2])
+        print(f"round {r + 1}/{args.rounds}: " + ", ".join(f"{v.name} {x:.2f}/s" for v, x in zip(variants, rates))
+              + f", ratio {round_ratios[-1]:.2f}x", flush=True)
+    bf16_faster = ours16_v.rate >= ours32_v.rate
+    one = Variant("ours stage 1 (1 follower, " + ("bf16" if bf16_faster else "fp32") + ")",
+                  (ours1 if bf16_faster else ACMASAC(base_cfg)).update, s1_ours)
+    for _ in range(3):
+        one.update(one.sample())
+    one.run_for(max(args.seconds / 3, 5.0))
+
+    best = ours16_v if bf16_faster else ours32_v
+    ratio = best.rate / plain_v.rate
+    print()
+    print(f"{'variant':<40} {'updates':>8} {'seconds':>8} {'updates/s':>10}")
+    for v in variants + [one]:
+        print(f"{v.name:<40} {v.n:>8d} {v.t:>8.1f} {v.rate:>10.2f}")
+    print(f"\nbatch {args.batch}, 5 followers, paper profile (obs dim {OBS_DIM}), torch threads {args.threads}, "
+          f"torch {torch.__version__}; ours best = {best.name}; ratio vs plain eager = {ratio:.2f}x")
+    print(f"the baseline pads every batch to the global maximum of {MAX_F} followers, so at stage 1 it runs at its "
+          f"5-follower rate: ours at stage 1 is {one.rate / plain_v.rate:.1f}x it")
+    load = os.getloadavg()[0]
+    note = (f"absolute rates depend on the machine and its load (1-min load average {load:.1f} on {cores} cores during "
+            "this run); the ratio, measured in interleaved rounds of the same run, is the comparable figure")
+    print("note: " + note)
+    print(json.dumps({"updates_per_s": round(best.rate, 3), "updates_per_s_variant": "bf16" if bf16_faster else "fp32",
+                      "baseline_updates_per_s": round(plain_v.rate, 3), "ratio": round(ratio, 3),
+                      "updates_per_s_fp32": round(ours32_v.rate, 3), "updates_per_s_bf16": round(ours16_v.rate, 3),
+                      "updates_per_s_1_follower": round(one.rate, 3), "ratio_per_round": [round(x, 2) for x in round_ratios],
+                      "ratio_1_follower_vs_padded_baseline": round(one.rate / plain_v.rate, 3),
+                      "batch": args.batch, "followers": 5,
+                      "profile": PROFILE, "threads": args.threads, "load_average_1min": round(load, 2),
+                      "baseline_max_abs_diff": diff, "note": note}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

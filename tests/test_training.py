@@ -1,0 +1,181 @@
+"""Training CLI: a smoke run logs and checkpoints, `--resume` continues to exactly the state a
+straight run reaches, checkpoints are atomic, and config errors name the file and the key."""
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from policies import train
+from policies.checkpoint import load, save_atomic
+from policies.train_config import build_train_config, load_train_config
+from sim.worlds import ConfigError
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = str(ROOT / "configs" / "train" / "acmasac.toml")
+
+
+def smoke(out, updates, resume=False):
+    argv = ["--config", CONFIG, "--out", str(out), "--smoke", "--max-updates", str(updates)] + (["--resume"] if resume else [])
+    assert train.main(argv) == 0
+    return load(out / train.CHECKPOINT)
+
+
+def learner_tensors(state):
+    """Every learner tensor in a checkpoint: weights, targets, temperatures and optimiser moments."""
+    s = state["learner"]
+    out = {"log_alpha": s["log_alpha"]}
+    for part in ("leader", "follower", "critic", "critic_target"):
+        out.update({f"{part}.{k}": v for k, v in s[part].items()})
+    for opt in ("opt_actor", "opt_critic", "opt_alpha"):
+        for pid, st in s[opt]["state"].items():
+            out.update({f"{opt}.{pid}.{k}": v for k, v in st.items() if torch.is_tensor(v)})
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("runs")
+    straight = smoke(base / "straight", 60)
+    split_30 = smoke(base / "split", 30)
+    split_60 = smoke(base / "split", 60, resume=True)
+    return base, straight, split_30, split_60
+
+
+def test_smoke_run_writes_logs_config_and_checkpoint(runs):
+    base, _, split_30, _ = runs
+    out = base / "straight"
+    for name in ("episodes.csv", "updates.csv", "config.json", train.CHECKPOINT):
+        assert (out / name).exists(), name
+    with open(out / "episodes.csv") as fh:
+        header = next(csv.reader(fh))
+    assert tuple(header) == train.EPISODE_FIELDS
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["run"]["seed"] == 1 and cfg["sac"]["batch_size"] == 32 and "commit" in cfg
+    assert split_30["counters"]["updates"] == 30 and split_30["config"]["run"]["max_updates"] == 30
+    assert not list(out.glob("*.tmp"))
+
+
+def test_resume_continues_the_counters(runs):
+    _, straight, split_30, split_60 = runs
+    assert split_60["counters"]["updates"] == 60 == straight["counters"]["updates"]
+    assert split_60["counters"]["transitions"] > split_30["counters"]["transitions"]
+    assert split_60["counters"]["transitions"] == straight["counters"]["transitions"]
+    assert split_60["counters"]["episodes"] == straight["counters"]["episodes"]
+
+
+def test_resume_is_exact(runs):
+    _, straight, split_30, split_60 = runs
+    a, b, mid = learner_tensors(straight), learner_tensors(split_60), learner_tensors(split_30)
+    assert a.keys() == b.keys()
+    different = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not different, different[:10]
+    assert any(not torch.equal(a[k], mid[k]) for k in a)  # the second half did train
+    # the rest of the state the run continues from is the same too
+    assert torch.equal(straight["torch_rng"], split_60["torch_rng"])
+    assert straight["np_rng"] == split_60["np_rng"]
+    assert straight["curriculum"] == split_60["curriculum"]
+    for k, v in straight["env"].items():
+        if k != "_acc":
+            assert (v == split_60["env"][k]).all(), k
+    for sa, sb in zip(straight["replay"]["buffers"], split_60["replay"]["buffers"]):
+        assert sa["size"] == sb["size"] and sa["pos"] == sb["pos"]
+        assert all(torch.equal(sa["data"][k], sb["data"][k]) for k in sa["data"])
+
+
+def test_resume_is_exact_across_stage_changes(tmp_path):
+    """Stages capped at one episode: the split point falls after a stage change (critics re-made)."""
+    text = Path(CONFIG).read_text()
+    lines = [("max_episodes_per_stage = [1, 1, 1, 1, 1]" if ln.startswith("max_episodes_per_stage") else ln)
+             for ln in text.splitlines()]
+    cfg = tmp_path / "fast_stages.toml"
+    cfg.write_text("\n".join(lines) + "\n")
+
+    def run(out, updates, resume=False):
+        argv = ["--config", str(cfg), "--out", str(out), "--smoke", "--max-updates", str(updates)]
+        assert train.main(argv + (["--resume"] if resume else [])) == 0
+        return load(out / train.CHECKPOINT)
+
+    straight = run(tmp_path / "a", 50)
+    mid = run(tmp_path / "b", 25)
+    split = run(tmp_path / "b", 50, resume=True)
+    assert mid["curriculum"]["stage"] > 1, "the split point should come after a stage change"
+    assert (tmp_path / "b" / "stage1.pt").exists()
+    assert straight["curriculum"] == split["curriculum"]
+    a, b = learner_tensors(straight), learner_tensors(split)
+    assert a.keys() == b.keys() and not [k for k in a if not torch.equal(a[k], b[k])]
+
+
+def test_new_run_refuses_an_existing_checkpoint(runs, capsys):
+    base = runs[0]
+    assert train.main(["--config", CONFIG, "--out", str(base / "straight"), "--smoke"]) == 2
+    assert "--resume" in capsys.readouterr().err
+
+
+# -- atomic checkpoints ---------------------------------------------------------------------
+def test_save_atomic_leaves_only_the_complete_file(tmp_path):
+    path = tmp_path / "ck.pt"
+    save_atomic({"w": torch.arange(5)}, path)
+    assert torch.equal(load(path)["w"], torch.arange(5))
+    save_atomic({"w": torch.arange(7)}, path)
+    assert torch.equal(load(path)["w"], torch.arange(7))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ck.pt"]
+
+
+def test_failed_save_keeps_the_old_file_and_no_temp(tmp_path):
+    path = tmp_path / "ck.pt"
+    save_atomic({"w": torch.ones(3)}, path)
+    before = path.read_bytes()
+    with pytest.raises(Exception):
+        save_atomic({"w": torch.zeros(3), "bad": lambda: None}, path)  # a lambda cannot be pickled
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ck.pt"]
+
+
+def test_load_missing_checkpoint_names_it(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        load(tmp_path / "nope.pt")
+
+
+# -- config validation ----------------------------------------------------------------------
+def write(tmp_path, text):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("text, key", [
+    ("[run]\nnum_envs = 0\n", "run.num_envs"),
+    ("[run]\nnum_envs = 2.5\n", "run.num_envs"),
+    ("[run]\nprofile = 'fancy'\n", "run.profile"),
+    ("[sac]\ngamma = 1.5\n", "sac.gamma"),
+    ("[sac]\nbf16 = 1\n", "sac.bf16"),
+    ("[sac]\nlr_actor = 'fast'\n", "sac.lr_actor"),
+    ("[curriculum]\nworlds = ['world1', 'world99']\nmax_episodes_per_stage = [1, 2]\n", "world99"),
+    ("[curriculum]\nmax_episodes_per_stage = [1, 2]\n", "curriculum.max_episodes_per_stage"),
+    ("[run]\nnum_envz = 4\n", "num_envz"),
+    ("[runn]\nseed = 1\n", "runn"),
+])
+def test_config_errors_name_the_file_and_the_key(tmp_path, text, key):
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as exc:
+        load_train_config(path)
+    assert str(path) in str(exc.value) and key in str(exc.value)
+
+
+def test_config_invalid_toml_and_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_train_config(write(tmp_path, "[run\n"))
+    with pytest.raises(ConfigError, match="missing.toml"):
+        load_train_config(tmp_path / "missing.toml")
+
+
+def test_shipped_configs_load_and_profile_reaches_the_learner():
+    for name in ("acmasac.toml", "acmasac_paper.toml"):
+        cfg = load_train_config(ROOT / "configs" / "train" / name)
+        assert cfg.sac.profile == cfg.run.profile
+    cfg = build_train_config({"run": {"profile": "paper"}})
+    assert cfg.sac.profile == "paper" and cfg.source == "<dict>"
