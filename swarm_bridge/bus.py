@@ -164,13 +164,24 @@ class Bus:
 
 
 class GroundStation:
-    """The launcher's (or a ground station's) side: publishes the mission, hears every agent's status."""
+    """The launcher's (or a ground station's) side: publishes the mission, hears every agent's status.
+
+    One session can serve successive swarms (`use_swarm`), so a launcher keeps its hub endpoint for a whole run."""
 
     def __init__(self, swarm: str, listen: Iterable[str] = (), connect: Iterable[str] = (), multicast: bool = False):
-        self.swarm = swarm
         self.session = zenoh.open(zenoh_config(listen, connect, multicast))
         self.status: dict[int, dict] = {}
         self.dropped: Counter[str] = Counter()
+        self._pub = self._sub = None
+        self.use_swarm(swarm)
+
+    def use_swarm(self, swarm: str) -> None:
+        """Talk to swarm `swarm` from now on (statuses heard so far are forgotten)."""
+        if self._sub is not None:
+            self._sub.undeclare()
+            self._pub.undeclare()
+        self.swarm = swarm
+        self.status = {}
         self._pub = self.session.declare_publisher(mission_key(swarm))
         self._sub = self.session.declare_subscriber(status_key(swarm, "*"), self._on_status)
 
@@ -192,6 +203,8 @@ class GroundStation:
         self.session.put(key, data)
 
     def close(self) -> None:
-        self._sub.undeclare()
-        self._pub.undeclare()
-        self.session.close()
+        if self.session is not None:
+            self._sub.undeclare()
+            self._pub.undeclare()
+            self.session.close()
+            self.session = None

@@ -1,0 +1,334 @@
+"""`swarm-sitl`: fly an exported policy through the whole onboard stack against the emulator, and score it.
+
+    swarm-sitl --world world5 --policy policies/pretrained/acmasac --episodes 5 --speed 5 --out runs/sitl [--seed 0]
+
+Per episode (one emulator process per episode, spawned from the episode seed swarm-eval flies for the same
+--seed, so both evaluate the very same episodes): start the emulator, one swarm-agent process per vehicle (Zenoh
+peers on 127.0.0.1 TCP, multicast scouting off, connected through the launcher's hub session), wait until every
+agent is READY, publish the mission, follow the emulator's ground-truth log to the episode's end (or a timeout),
+end the mission (agents hold), stop every child, score the log with sim.metrics.score_trajectory and draw it.
+Writes OUT/summary.json (swarm-eval's keys via sim.metrics.summarize, plus per-episode records) and
+OUT/episodes/NNN_seed*/trajectory.png; exits 0 when every episode ran, 1 when one could not, 130 on Ctrl-C, with
+no child process left and no port left bound in every case."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import select
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sim.metrics import EpisodeRecord, summarize
+from sim.policy_manifest import ManifestError, load_manifest
+from sim.seeds import eval_episode_seeds
+from sim.worlds import ConfigError, load_world
+from swarm_bridge.bus import GroundStation
+from swarm_bridge.payload import Mission
+from swarm_bridge.procs import Child, ChildGroup
+from swarm_bridge.truthlog import TruthLog
+
+PY = sys.executable
+MISSION_REPEAT_S = 0.5  # wall: the mission is re-published so a late subscriber still hears it
+
+
+class EpisodeError(RuntimeError):
+    """An episode that could not be flown (a child died, nobody got ready); the message says what and where."""
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class SitlOptions:
+    world: str
+    policy: str
+    episodes: int
+    speed: float
+    out: Path
+    seed: int = 0
+    flavour: str = "px4"
+    setpoint: str = "velocity"
+    telemetry_hz: float = 20.0
+    episode_steps: int | None = None
+    altitude_base: float = 20.0
+    altitude_step: float = 2.0
+    ready_timeout_s: float = 90.0
+    leader_lost_s: float = 1.0
+    stale_s: float = 0.5
+    plots: bool = True
+    quiet: bool = False
+
+
+@dataclass
+class EpisodeResult:
+    index: int
+    seed: int
+    record: EpisodeRecord | None
+    wall_s: float
+    error: str | None = None
+    agents_held: bool = False
+    agent_failsafes: list[str] = field(default_factory=list)
+    start_speeds: list[float] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {"index": self.index, "seed": self.seed, "wall_s": round(self.wall_s, 2), "error": self.error,
+             "agents_held": self.agents_held, "agent_failsafes": self.agent_failsafes,
+             "start_speeds": [round(v, 2) for v in self.start_speeds]}
+        if self.record is not None:
+            d.update(self.record.to_dict())
+        return d
+
+
+class SitlRun:
+    """One swarm-sitl invocation: the hub session, the children, the episodes."""
+
+    def __init__(self, opts: SitlOptions):
+        self.o = opts
+        self.world = load_world(opts.world)
+        self.manifest = load_manifest(opts.policy)
+        if self.world.followers > self.manifest.max_followers:
+            raise ManifestError(f"{opts.policy}: the policy takes at most {self.manifest.max_followers} followers, "
+                                f"{self.world.name} has {self.world.followers}")
+        self.children = ChildGroup()
+        self.ports: dict[str, list[int]] = {"zenoh_tcp": [], "mavlink_udp": []}
+        self.hub = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.ports["zenoh_tcp"].append(int(self.hub.rsplit(":", 1)[1]))
+        self.gs: GroundStation | None = None
+
+    def say(self, text: str) -> None:
+        if not self.o.quiet:
+            print(f"[swarm-sitl] {text}", flush=True)
+
+    # ---- one episode ------------------------------------------------------------------------------------------
+    def _start_emulator(self, ep_dir: Path, seed: int) -> tuple[Child, dict, TruthLog]:
+        o = self.o
+        truth = ep_dir / "truth.jsonl"
+        argv = [PY, "-m", "sim.emulator.cli", "--world", o.world, "--seed", str(seed), "--speed", str(o.speed),
+                "--flavour", o.flavour, "--bind-base", "0", "--send-base", "-1", "--telemetry-hz", str(o.telemetry_hz),
+                "--altitude-base", str(o.altitude_base), "--altitude-step", str(o.altitude_step),
+                "--truth-log", str(truth)]
+        if o.episode_steps is not None:
+            argv += ["--episode-steps", str(o.episode_steps)]
+        emu = self.children.start("emulator", argv, ep_dir / "emulator.log", stdout_pipe=True)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([emu.proc.stdout], [], [], 0.2)
+            if ready:
+                line = emu.proc.stdout.readline()
+                if line:
+                    info = json.loads(line)
+                    if info.get("event") == "ready":
+                        self.ports["mavlink_udp"] += [v["bind_port"] for v in info["vehicles"]]
+                        return emu, info, TruthLog(truth)
+            if not emu.alive():
+                break
+        raise EpisodeError(f"emulator did not become ready: {emu.log_tail()}")
+
+    def _start_agents(self, ep_dir: Path, info: dict, swarm: str) -> list[Child]:
+        o = self.o
+        agents = []
+        n = len(info["vehicles"])
+        for i, v in enumerate(info["vehicles"]):
+            port = free_tcp_port()
+            self.ports["zenoh_tcp"].append(port)
+            argv = [PY, "-m", "swarm_bridge.cli", "--id", str(v["sysid"]), "--role", v["role"],
+                    "--connect", f"udpout:127.0.0.1:{v['bind_port']}", "--policy", o.policy, "--swarm", swarm,
+                    "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--zenoh-connect", self.hub,
+                    "--altitude", str(v["altitude"]), "--setpoint", o.setpoint, "--swarm-size", str(n),
+                    "--stale-s", str(o.stale_s), "--leader-lost-s", str(o.leader_lost_s)]
+            agents.append(self.children.start(f"agent{v['sysid']}", argv, ep_dir / f"agent{v['sysid']}.log"))
+        return agents
+
+    def _check_alive(self, emu: Child, agents: list[Child]) -> None:
+        for c in [emu, *agents]:
+            if not c.alive():
+                raise EpisodeError(f"{c.name} exited with code {c.proc.returncode}:\n{c.log_tail()}")
+
+    def run_episode(self, index: int, seed: int) -> EpisodeResult:
+        o = self.o
+        t0 = time.monotonic()
+        ep_dir = o.out / "episodes" / f"{index:03d}_seed{seed}"
+        ep_dir.mkdir(parents=True, exist_ok=True)
+        swarm = f"sitl-{index}-{seed}"
+        ids: list[int] = []
+        try:
+            emu, info, truth = self._start_emulator(ep_dir, seed)
+            agents = self._start_agents(ep_dir, info, swarm)
+            ids = [v["sysid"] for v in info["vehicles"]]
+            statuses = self.gs.status
+            deadline = time.monotonic() + o.ready_timeout_s
+            while not all(statuses.get(i, {}).get("state") == "ready" for i in ids):
+                self._check_alive(emu, agents)
+                failed = [s for i in ids if (s := statuses.get(i, {})).get("state") == "failed"]
+                if failed:
+                    raise EpisodeError(f"agent {failed[0]['id']} failed: {failed[0].get('reason')}")
+                if time.monotonic() > deadline:
+                    raise EpisodeError(f"agents not READY after {o.ready_timeout_s:.0f} s: "
+                                       f"{ {i: statuses.get(i, {}).get('state') for i in ids} }")
+                time.sleep(0.05)
+            goal = tuple(info["goal"])
+            mission_seq = 1
+            self.gs.publish(Mission(mission_seq, "active", goal))
+            steps_limit = info["episode_steps"]
+            # wall budget: the whole episode at the emulator's speed, three times over, plus start-up slack
+            episode_deadline = time.monotonic() + 3.0 * steps_limit * info["dt"] / o.speed + 30.0
+            next_repeat = time.monotonic() + MISSION_REPEAT_S
+            while True:
+                truth.poll()
+                if truth.finished:
+                    break
+                self._check_alive(emu, agents)
+                now = time.monotonic()
+                if now > episode_deadline:
+                    self.say(f"episode {index}: no episode end within the wall budget; scoring what the log holds")
+                    break
+                if now >= next_repeat:
+                    self.gs.publish(Mission(mission_seq, "active", goal))
+                    next_repeat = now + MISSION_REPEAT_S
+                time.sleep(0.02)
+            start_speeds = [v["v"] for v in truth.steps[0]["vehicles"]] if truth.steps else []
+            self.gs.publish(Mission(mission_seq + 1, "end", goal))
+            held_deadline = time.monotonic() + 5.0
+            while time.monotonic() < held_deadline and not all(
+                    statuses.get(i, {}).get("state") in ("holding", "landing") for i in ids):
+                time.sleep(0.05)
+            held = all(statuses.get(i, {}).get("state") in ("holding", "landing") for i in ids)
+            failsafes = sorted({f"{i}: {s.get('reason')}" for i in ids if (s := statuses.get(i, {})).get("reason")
+                                and s.get("reason") not in ("mission ended",) and s.get("state") == "holding"})
+            self.children.stop(agents)
+            self.children.stop([emu], sig=signal.SIGINT)
+            truth.poll()
+            if not truth.steps:
+                raise EpisodeError("the episode never started (no step in the truth log)")
+            record = truth.score(seed=seed)
+            if o.plots:
+                self._plot(truth, record, ep_dir)
+            return EpisodeResult(index, seed, record, time.monotonic() - t0, agents_held=held,
+                                 agent_failsafes=failsafes, start_speeds=start_speeds)
+        except EpisodeError as exc:
+            return EpisodeResult(index, seed, None, time.monotonic() - t0, error=str(exc))
+        finally:
+            self.children.stop()
+
+    def _plot(self, truth: TruthLog, record: EpisodeRecord, ep_dir: Path) -> None:
+        try:
+            from sim.plotting import plot_episode
+        except ImportError as exc:  # matplotlib is not part of the onboard install
+            self.say(f"no trajectory PNG ({exc}); install the [train] or [dev] extra for plots")
+            return
+        plot_episode(truth.trajectory(record, self.world.name), ep_dir / "trajectory.png",
+                     title=f"SITL {self.world.name} seed {record.seed}: {record.outcome_name} after {record.length} steps")
+
+    # ---- the run ----------------------------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        o = self.o
+        o.out.mkdir(parents=True, exist_ok=True)
+        seeds = eval_episode_seeds(o.seed, o.episodes)
+        self.gs = GroundStation("sitl", listen=[self.hub])  # one hub for the run; each episode has its own swarm name
+        results: list[EpisodeResult] = []
+        t0 = time.monotonic()
+        try:
+            for k, seed in enumerate(seeds):
+                self.gs.use_swarm(f"sitl-{k}-{seed}")
+                res = self.run_episode(k, seed)
+                results.append(res)
+                elapsed = time.monotonic() - t0
+                eta = elapsed / (k + 1) * (len(seeds) - k - 1)
+                if res.record is not None:
+                    r = res.record
+                    self.say(f"{self.world.name} episode {k + 1}/{len(seeds)} seed {seed}: {r.outcome_name} after "
+                             f"{r.length} steps, FKR {r.fkr:.2f} ({res.wall_s:.1f} s wall); ETA {eta:.0f} s")
+                else:
+                    self.say(f"{self.world.name} episode {k + 1}/{len(seeds)} seed {seed}: ERROR {res.error}; "
+                             f"ETA {eta:.0f} s")
+        finally:
+            self.children.stop()
+            self.gs.close()
+        return self._summary(results, time.monotonic() - t0)
+
+    def _summary(self, results: list[EpisodeResult], wall_s: float) -> dict[str, Any]:
+        o = self.o
+        records = [r.record for r in results if r.record is not None]
+        doc: dict[str, Any] = summarize(records) if records else {"episodes": 0}
+        doc.update({"world": self.world.name, "seed": o.seed, "policy": str(o.policy), "profile": self.manifest.profile,
+                    "speed": o.speed, "flavour": o.flavour, "setpoint": o.setpoint, "mode": "sitl",
+                    "episode_steps": o.episode_steps, "wall_s": round(wall_s, 2),
+                    "errors": [{"index": r.index, "seed": r.seed, "error": r.error} for r in results if r.error],
+                    "records": [r.to_dict() for r in results], "children": self.children.pids, "ports": self.ports})
+        path = o.out / "summary.json"
+        path.write_text(json.dumps(doc, indent=2))
+        if records and o.plots:
+            try:
+                from sim.plotting import plot_metrics
+                plot_metrics({self.world.name: doc}, o.out / "metrics.png", title=f"SITL {o.policy}")
+            except ImportError:
+                pass
+        return doc
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="swarm-sitl", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--world", default="world5", help="world name (configs/worlds) or TOML path")
+    p.add_argument("--policy", required=True, help="exported policy folder")
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--speed", type=float, default=5.0, help="emulated seconds per wall second")
+    p.add_argument("--out", default="runs/sitl", help="output folder (summary.json, episodes/*/trajectory.png)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed: the same episodes as swarm-eval --seed")
+    p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
+    p.add_argument("--setpoint", choices=("velocity", "acceleration"), default="velocity")
+    p.add_argument("--telemetry-hz", type=float, default=20.0, help="emulator fast-stream rate (>= the 10 Hz tick)")
+    p.add_argument("--episode-steps", type=int, default=None, help="cap the episode length (default: the world's)")
+    p.add_argument("--altitude-base", type=float, default=20.0, help="vehicle i flies at BASE + STEP * i metres")
+    p.add_argument("--altitude-step", type=float, default=2.0)
+    p.add_argument("--leader-lost-s", type=float, default=1.0, help="agents' leader-lost bound (vehicle time)")
+    p.add_argument("--stale-s", type=float, default=0.5, help="agents' teammate staleness bound (vehicle time)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def _raise_interrupt(signum, frame):  # SIGTERM takes the same clean path as Ctrl-C
+    raise KeyboardInterrupt
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    if a.episodes < 1:
+        print("swarm-sitl: --episodes must be >= 1", file=sys.stderr)
+        return 2
+    if not (math.isfinite(a.speed) and 0.1 <= a.speed <= 100):
+        print(f"swarm-sitl: --speed must be in [0.1, 100], got {a.speed}", file=sys.stderr)
+        return 2
+    opts = SitlOptions(world=a.world, policy=a.policy, episodes=a.episodes, speed=a.speed, out=Path(a.out), seed=a.seed,
+                       flavour=a.flavour, setpoint=a.setpoint, telemetry_hz=a.telemetry_hz,
+                       episode_steps=a.episode_steps, altitude_base=a.altitude_base, altitude_step=a.altitude_step,
+                       leader_lost_s=a.leader_lost_s, stale_s=a.stale_s, plots=not a.no_plots, quiet=a.quiet)
+    try:
+        run = SitlRun(opts)
+    except (ConfigError, ManifestError, ValueError, OSError) as exc:
+        print(f"swarm-sitl: {exc}", file=sys.stderr)
+        return 2
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        doc = run.run()
+    except KeyboardInterrupt:
+        run.children.stop()
+        print("swarm-sitl: interrupted; every child stopped", file=sys.stderr)
+        return 130
+    line = {k: doc.get(k) for k in ("world", "episodes", "sr", "fkr", "smt", "mean_success_length")}
+    print(json.dumps(line), flush=True)
+    return 1 if doc["errors"] or not doc.get("episodes") else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
