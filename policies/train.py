@@ -115,6 +115,23 @@ class Trainer:
         except ImportError:  # tensorboard is in the train extra; logs still go to CSV
             self.tb = None
 
+    def truncate_logs(self) -> None:
+        """Drop log rows written after the checkpoint being resumed, so no episode is counted twice."""
+        for name, col, limit in (("episodes.csv", "episode", self.episodes), ("updates.csv", "updates", self.updates)):
+            path = self.out / name
+            if not path.exists():
+                continue
+            with open(path, newline="") as fh:
+                rows = list(csv.reader(fh))
+            if not rows:
+                continue
+            k = rows[0].index(col)
+            keep = [rows[0]] + [r for r in rows[1:] if int(float(r[k])) <= limit]
+            tmp = path.with_suffix(".tmp")
+            with open(tmp, "w", newline="") as fh:
+                csv.writer(fh).writerows(keep)
+            tmp.replace(path)
+
     def _close_logs(self) -> None:
         self._ep_fh.close()
         self._up_fh.close()
@@ -122,8 +139,13 @@ class Trainer:
             self.tb.close()
 
     # -- the loop ------------------------------------------------------------------------------
+    def request_stop(self, *_: object) -> None:
+        """SIGTERM/SIGINT handler: finish the current update, checkpoint, exit cleanly."""
+        self._stop = True
+
     def run(self) -> None:
         r, cur = self.cfg.run, self.curriculum
+        self._stop = False
         self._open_logs()
         start = time.monotonic()
         wall0 = self.wall_s
@@ -134,6 +156,9 @@ class Trainer:
             while not self.finished:
                 now = time.monotonic()
                 self.wall_s = wall0 + (now - start)
+                if self._stop:
+                    print(f"[train] stop requested; checkpointing at {self.updates} updates (resume with --resume)", flush=True)
+                    break
                 if self.wall_s >= r.max_minutes * 60 or (r.max_updates and self.updates >= r.max_updates):
                     print(f"[train] budget reached ({self.wall_s / 60:.1f} min, {self.updates} updates); checkpointing", flush=True)
                     break
@@ -189,7 +214,10 @@ class Trainer:
                 self.tb.add_scalar("episode/return", ret, self.episodes)
                 self.tb.add_scalar("episode/success", float(ep["success"][i]), self.episodes)
                 self.tb.add_scalar("episode/fkr", float(ep["fkr"][i]), self.episodes)
-            stage_done |= self.curriculum.record(bool(ep["success"][i]), float(ep["fkr"][i]), ret)
+            # (decision) the CV criterion reads the leader's return: the mission's own signal. The team
+            # return grows with episode length through the followers' per-step rewards, so its CV
+            # measures how far the goal was, not how stable the policy is.
+            stage_done |= self.curriculum.record(bool(ep["success"][i]), float(ep["fkr"][i]), float(ep["return_leader"][i]))
         self._ep_fh.flush()
         return stage_done
 
@@ -225,6 +253,25 @@ class Trainer:
         self.save()
 
 
+def apply_overrides(cfg: TrainConfig, items: list[str]) -> TrainConfig:
+    """Apply `table.key=value` overrides, validated as if they had been in the file."""
+    import tomllib
+
+    doc = {k: v for k, v in cfg.to_dict().items() if k != "source"}
+    for item in items:
+        key, sep, value = item.partition("=")
+        table, dot, name = key.strip().partition(".")
+        if not sep or not dot or table not in doc:
+            raise SystemExit(f"swarm-train: --set {item!r}: expected TABLE.KEY=VALUE with TABLE one of {sorted(doc)}")
+        try:
+            doc[table][name] = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError as exc:
+            raise SystemExit(f"swarm-train: --set {item!r}: the value is not TOML: {exc}") from exc
+    out = build_train_config(doc, f"{cfg.source} (with --set {' '.join(items)})")
+    out.source = cfg.source
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="swarm-train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="configs/train/acmasac.toml")
@@ -233,6 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--smoke", action="store_true", help="a tiny run (a few hundred steps) for tests")
     ap.add_argument("--max-minutes", type=float, help="override run.max_minutes")
     ap.add_argument("--max-updates", type=int, help="override run.max_updates")
+    ap.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
+                    help="override a config key (TOML value syntax), also on --resume, e.g. curriculum.max_episodes_per_stage=[400,300,300,300,9000]")
     args = ap.parse_args(argv)
     out = Path(args.out)
     if args.resume:
@@ -244,6 +293,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"swarm-train: {out / CHECKPOINT} exists; pass --resume to continue it or choose another --out", file=sys.stderr)
             return 2
         cfg = load_train_config(args.config)
+    if args.set:
+        cfg = apply_overrides(cfg, args.set)
     if args.smoke:
         cfg.run.num_envs, cfg.run.warmup_transitions, cfg.run.max_updates = 4, 256, cfg.run.max_updates or 40
         cfg.sac.batch_size = 32
@@ -256,8 +307,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume:
         trainer.restore(state)
         print(f"[train] resumed {out} at stage {trainer.curriculum.stage}, {trainer.updates} updates, {trainer.episodes} episodes", flush=True)
+        trainer.truncate_logs()
+        with open(out / "resumes.jsonl", "a") as fh:  # what each session changed, for the record
+            fh.write(json.dumps({"argv": sys.argv, "commit": git_commit(), "updates": trainer.updates, "set": args.set}) + "\n")
     else:
         (out / "config.json").write_text(json.dumps(cfg.to_dict() | {"commit": git_commit(), "argv": sys.argv}, indent=2, default=list))
+    import signal
+
+    for sig in (signal.SIGTERM, signal.SIGINT):  # background jobs ignore SIGINT, so SIGTERM is the stop signal
+        signal.signal(sig, trainer.request_stop)
     trainer.run()
     return 0
 
