@@ -179,3 +179,54 @@ def test_shipped_configs_load_and_profile_reaches_the_learner():
         assert cfg.sac.profile == cfg.run.profile
     cfg = build_train_config({"run": {"profile": "paper"}})
     assert cfg.sac.profile == "paper" and cfg.source == "<dict>"
+
+
+def test_set_overrides_apply_on_resume_and_are_validated(tmp_path):
+    out = tmp_path / "r"
+    assert train.main(["--smoke", "--out", str(out), "--max-updates", "5"]) == 0
+    assert train.main(["--smoke", "--out", str(out), "--resume", "--max-updates", "8",
+                       "--set", "curriculum.max_episodes_per_stage=[7,6,5,4,3]"]) == 0
+    state = load(out / "checkpoint.pt")
+    assert tuple(state["config"]["curriculum"]["max_episodes_per_stage"]) == (7, 6, 5, 4, 3)
+    assert state["counters"]["updates"] == 8
+    assert json.loads((out / "resumes.jsonl").read_text().splitlines()[-1])["set"] == ["curriculum.max_episodes_per_stage=[7,6,5,4,3]"]
+    with pytest.raises(ConfigError, match="curriculum.sr_threshold"):
+        train.main(["--smoke", "--out", str(out), "--resume", "--set", "curriculum.sr_threshold=7"])
+    with pytest.raises(SystemExit, match="TABLE.KEY=VALUE"):
+        train.main(["--smoke", "--out", str(out), "--resume", "--set", "nonsense"])
+
+
+def test_resume_drops_log_rows_written_after_the_checkpoint(tmp_path):
+    out = tmp_path / "r"
+    assert train.main(["--smoke", "--out", str(out), "--max-updates", "5"]) == 0
+    saved = load(out / "checkpoint.pt")["counters"]["episodes"]
+    with open(out / "episodes.csv", "a", newline="") as fh:  # rows a crash left behind the checkpoint
+        csv.writer(fh).writerow([saved + 1] + ["0"] * 10)
+    assert train.main(["--smoke", "--out", str(out), "--resume", "--max-updates", "5"]) == 0
+    with open(out / "episodes.csv", newline="") as fh:
+        episodes = [int(r["episode"]) for r in csv.DictReader(fh)]
+    assert episodes == sorted(set(episodes)) and all(e <= saved for e in episodes)
+
+
+def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "r"
+    proc = subprocess.Popen([sys.executable, "-m", "policies.train", "--smoke", "--out", str(out), "--max-updates", "100000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        end = time.monotonic() + 60
+        while not (out / "updates.csv").exists() or (out / "updates.csv").stat().st_size < 200:  # a few updates logged
+            assert time.monotonic() < end and proc.poll() is None, "training did not start"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        text, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, text
+    assert "stop requested" in text
+    assert load(out / "checkpoint.pt")["counters"]["updates"] > 0
