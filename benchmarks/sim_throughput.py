@@ -2,7 +2,9 @@
 
 Usage: python benchmarks/sim_throughput.py [--world world5] [--envs 1 64 256 1024 4096] [--seconds 2]
 Prints one line per measurement; the last line is one JSON object with `steps_per_s` (E -> env-steps/s),
-`loop_steps_per_s` and `ratio_vs_loop_at_256` (wall clock), and the same per CPU-second of this process
+`loop_steps_per_s` and `ratio_vs_loop_at_256` (wall clock) against the step as a per-episode,
+per-vehicle loop over the shared contract functions, the same against a hand-written scalar-math
+loop (`math_loop_steps_per_s`, `ratio_vs_math_loop_at_256`), and the same per CPU-second of this process
 (`cpu_steps_per_s`, ...), which other jobs on shared cores disturb less. Random actions, auto-reset on.
 Before timing, the loop version is checked against the batched env on the same states (noise off), so
 the two are the same step: dynamics, obstacle motion, events, rewards and observations."""
@@ -25,7 +27,14 @@ from sim.contract import (  # noqa: E402
     AIRSPACE_X, AIRSPACE_Y, BOUNDARY_MARGIN, COLLISION_RADIUS, DT, FOLLOWER_LIMITS, FORMATION_CLOSE_RADIUS,
     FORMATION_RADIUS, GOAL_RADIUS, LEADER_LIMITS, OBSTACLE_WARN_RADIUS, SPEED_MATCH_TOL,
 )
+from sim import rng  # noqa: E402
+from sim.contract import (  # noqa: E402
+    FOLLOWER, LEADER, follower_observation, leader_observation, proximity_reading, scale_action, step_dynamics,
+)
 from sim.env import BatchedSwarmEnv  # noqa: E402
+from sim.events import RUNNING, step_events  # noqa: E402
+from sim.rewards import follower_reward, leader_reward  # noqa: E402
+from sim.scenario import move_obstacles, spawn  # noqa: E402
 from sim.worlds import load_world  # noqa: E402
 
 TWO_PI = 2.0 * math.pi
@@ -153,6 +162,45 @@ class LoopSwarmEnv:
             ep["t"] = int(gt["t"][e])
 
 
+class SharedFunctionLoopEnv:
+    """The batched env's step as a plain loop that calls the world contract's own functions one
+    episode and one vehicle at a time: the step as it reads before vectorising (no second copy of
+    the physics). Noise and auto-reset as in the batched env, drawn per episode."""
+
+    def __init__(self, world: str, num_envs: int, seed: int = 0) -> None:
+        self.env = BatchedSwarmEnv(world, num_envs, autoreset=False)  # only for spawns and noise streams
+        self.env.reset(seed=seed)
+        self.w = self.env.world
+        self.E, self.F = num_envs, self.env.max_followers
+
+    def step(self, actions: np.ndarray) -> None:
+        env, w = self.env, self.w
+        for e in range(self.E):
+            lead = step_dynamics(env.leader[e], scale_action(actions[e, 0], LEADER), LEADER)
+            fols = env.followers[e].copy()
+            for j in range(self.F):
+                if env.follower_mask[e, j]:
+                    fols[j] = step_dynamics(env.followers[e, j], scale_action(actions[e, 1 + j], FOLLOWER), FOLLOWER)
+            env.leader[e], env.followers[e] = lead, fols
+            env.obstacles[e], env.obstacle_vel[e] = move_obstacles(w, env.obstacles[e], env.obstacle_vel[e])
+            ev = step_events(lead, fols, env.follower_mask[e], env.goal[e], env.obstacles[e], env.obstacle_mask[e])
+            leader_reward(lead, fols, env.follower_mask[e], ev)
+            follower_reward(lead, fols, env.follower_mask[e], ev)
+            env.t[e] += 1
+            noise = rng.normal(env.episode_seed[e:e + 1], np.uint64(env.t[e]) * np.uint64(16) + np.uint64(7), (1 + self.F) * env.obs_dim)
+            noise = noise.reshape(1 + self.F, env.obs_dim) * w.noise_std
+            r, b = proximity_reading(lead, env.obstacles[e], env.obstacle_mask[e])
+            leader_observation(lead, env.goal[e], r, b, w.observation_profile, noise[0])
+            for j in range(self.F):
+                if env.follower_mask[e, j]:
+                    r, b = proximity_reading(fols[j], env.obstacles[e], env.obstacle_mask[e])
+                    follower_observation(fols[j], lead, r, b, w.observation_profile, noise[1 + j])
+            if ev.outcome != RUNNING or env.t[e] >= w.episode_steps:
+                sc = spawn(w, env.episode_seed[e:e + 1] + np.uint64(1))
+                env.leader[e], env.followers[e], env.goal[e] = sc.leader[0], sc.followers[0], sc.goal[0]
+                env.obstacles[e], env.obstacle_vel[e], env.t[e] = sc.obstacles[0], sc.obstacle_vel[0], 0
+
+
 def check_loop_matches_batched(world: str, steps: int = 40, E: int = 8) -> None:
     """The loop version must compute the batched env's step: same rewards and noise-free observations."""
     env = BatchedSwarmEnv(world, E, autoreset=False, noise_std=0.0)
@@ -206,6 +254,13 @@ def time_loop(world: str, E: int, seconds: float) -> tuple[float, float]:
     return _rate(lambda n: env.step(acts[n % 16]), E, seconds, windows=1)
 
 
+def time_shared_loop(world: str, E: int, seconds: float) -> tuple[float, float]:
+    env = SharedFunctionLoopEnv(world, E)
+    acts = np.random.default_rng(0).uniform(-1, 1, (16, E, 1 + env.F, 2))
+    env.step(acts[0])
+    return _rate(lambda n: env.step(acts[n % 16]), E, seconds, windows=1)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--world", default="world5")
@@ -219,14 +274,20 @@ def main(argv: list[str] | None = None) -> int:
     for E in args.envs:
         rates[E], cpu[E] = time_batched(args.world, E, args.seconds)
         print(f"batched  E={E:5d}: {rates[E]:12,.0f} env-steps/s  ({cpu[E]:12,.0f} per CPU-second)")
-    loop, loop_cpu = time_loop(args.world, 256, args.seconds)
-    print(f"loop     E=  256: {loop:12,.0f} env-steps/s  ({loop_cpu:12,.0f} per CPU-second)")
+    loop, loop_cpu = time_shared_loop(args.world, 256, args.seconds)
+    print(f"loop     E=  256: {loop:12,.0f} env-steps/s  ({loop_cpu:12,.0f} per CPU-second)  "
+          "[per-episode, per-vehicle calls of the shared contract functions]")
+    mloop, mloop_cpu = time_loop(args.world, 256, args.seconds)
+    print(f"math loop E= 256: {mloop:12,.0f} env-steps/s  ({mloop_cpu:12,.0f} per CPU-second)  "
+          "[hand-written scalar math, no numpy: the fastest loop we could write]")
     if 256 not in rates:
         rates[256], cpu[256] = time_batched(args.world, 256, args.seconds)
     result = {"world": args.world, "steps_per_s": {str(E): round(r) for E, r in rates.items()},
               "loop_steps_per_s": round(loop), "ratio_vs_loop_at_256": round(rates[256] / loop, 2),
               "cpu_steps_per_s": {str(E): round(r) for E, r in cpu.items()}, "loop_cpu_steps_per_s": round(loop_cpu),
-              "cpu_ratio_vs_loop_at_256": round(cpu[256] / loop_cpu, 2)}
+              "cpu_ratio_vs_loop_at_256": round(cpu[256] / loop_cpu, 2),
+              "math_loop_steps_per_s": round(mloop), "ratio_vs_math_loop_at_256": round(rates[256] / mloop, 2),
+              "cpu_ratio_vs_math_loop_at_256": round(cpu[256] / mloop_cpu, 2)}
     print(json.dumps(result))
     return 0
 
