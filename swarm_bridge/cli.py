@@ -44,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm-size", type=int, default=None, help="vehicles in the swarm (checked against the policy)")
     p.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file (32 bytes, 64 hex or a passphrase)")
     p.add_argument("--allow-unsigned", action="store_true", help="with --signing-key, accept unsigned frames")
+    p.add_argument("--stats-out", default=None, help="on exit, write control-loop timing (latency, tick intervals) as JSON")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -82,7 +83,19 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # e.g. a Zenoh endpoint already taken
         print(f"swarm-agent: {exc}", file=sys.stderr)
         return 1
+    if args.stats_out:
+        write_stats(agent, args.stats_out)
     return 1 if any(to == "failed" for _, _, to, _ in agent.transitions) else 0
+
+
+def write_stats(agent: Agent, path: str) -> None:
+    """Raw timing samples of the control loop (seconds), for benchmarks/agent_loop.py."""
+    import json
+
+    with open(path, "w") as f:
+        json.dump({"id": agent.cfg.uav_id, "rate_hz": agent.cfg.rate_hz, "latency_s": list(agent.latency_s),
+                   "tick_wall_s": list(agent.tick_wall), "policy_ticks": agent.policy_ticks,
+                   "transitions": agent.transitions}, f)
 
 
 if __name__ == "__main__":

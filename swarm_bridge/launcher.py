@@ -235,6 +235,7 @@ class SitlRun:
         o.out.mkdir(parents=True, exist_ok=True)
         seeds = eval_episode_seeds(o.seed, o.episodes)
         self.gs = GroundStation("sitl", listen=[self.hub])  # one hub for the run; each episode has its own swarm name
+        self.say(f"{self.world.name}: {len(seeds)} episode(s) at speed {o.speed:g}, Zenoh hub {self.hub}, out {o.out}")
         results: list[EpisodeResult] = []
         t0 = time.monotonic()
         try:

@@ -156,13 +156,14 @@ class MavLink:
     def _on_readable(self) -> None:
         conn = self._conn
         for _ in range(MAX_MESSAGES_PER_WAKE):
+            arrived = time.perf_counter()  # before the read: the latency budget includes parsing
             try:
                 msg = conn.recv_msg()
             except OSError:
                 break  # a TCP peer gone: autoreconnect retries on the next read
             if msg is None:
                 break
-            self._handle(msg, time.perf_counter())
+            self._handle(msg, arrived)
 
     def _handle(self, msg, arrived: float) -> None:
         kind = msg.get_type()

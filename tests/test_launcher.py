@@ -1,0 +1,108 @@
+"""swarm-sitl end to end at CI size (the README's main command): scores with swarm-eval's keys, draws the episode,
+and leaves no child process and no port behind, on success and on Ctrl-C."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+POLICY = Path(__file__).parent / "data" / "policy_smoke"
+CMD = [sys.executable, "-m", "swarm_bridge.launcher", "--policy", str(POLICY), "--altitude-base", "5", "--altitude-step", "1"]
+EVAL_KEYS = {"sr", "sr_ci", "fkr", "fkr_ci", "fkr_per_follower", "smt", "mean_success_length", "episodes", "world"}
+
+
+def children_of(pid: int) -> set[int]:
+    """Every live descendant of pid (from /proc)."""
+    parents: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+                parents[int(d.name)] = int(fields[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, frontier = set(), {pid}
+    while frontier:
+        frontier = {c for c, p in parents.items() if p in frontier} - out
+        out |= frontier
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def port_free(port: int, kind: int) -> bool:
+    """Nobody holds the port. SO_REUSEADDR lets TCP bind over TIME_WAIT leftovers of closed connections (kernel
+    bookkeeping, no process), while a live listener or bound socket still refuses the bind."""
+    with socket.socket(socket.AF_INET, kind) as s:
+        if kind == socket.SOCK_STREAM:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(("127.0.0.1", port))
+            return True
+        except OSError:
+            return False
+
+
+def test_main_command_scores_plots_and_leaves_nothing_behind(tmp_path):
+    out = tmp_path / "sitl"
+    r = subprocess.run(CMD + ["--world", "world1", "--episodes", "1", "--speed", "10", "--episode-steps", "60",
+                              "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert re.search(r"episode 1/1 seed \d+: \w+ after \d+ steps", r.stdout), r.stdout
+    doc = json.loads((out / "summary.json").read_text())
+    assert EVAL_KEYS <= set(doc) and doc["episodes"] == 1 and doc["world"] == "world1" and not doc["errors"]
+    from sim.seeds import eval_episode_seeds
+    rec = doc["records"][0]
+    assert rec["seed"] == eval_episode_seeds(0, 1)[0]  # the episode swarm-eval --seed 0 flies first
+    assert 1 <= rec["length"] <= 60 and rec["agents_held"], rec
+    assert (out / "episodes" / f"000_seed{rec['seed']}" / "trajectory.png").stat().st_size > 10_000
+    assert json.loads(r.stdout.strip().splitlines()[-1])["episodes"] == 1
+    assert doc["children"] and not any(alive(p) for p in doc["children"])
+    for port in doc["ports"]["zenoh_tcp"]:
+        assert port_free(port, socket.SOCK_STREAM), port
+    for port in doc["ports"]["mavlink_udp"]:
+        assert port_free(port, socket.SOCK_DGRAM), port
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_stops_every_child_and_frees_the_hub(tmp_path, sig):
+    out = tmp_path / "sitl"
+    p = subprocess.Popen(CMD + ["--world", "world2", "--episodes", "3", "--speed", "2", "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        hub_line = p.stdout.readline()
+        hub = int(re.search(r"Zenoh hub tcp/127\.0\.0\.1:(\d+)", hub_line).group(1))
+        deadline = time.monotonic() + 60
+        kids: set[int] = set()
+        while time.monotonic() < deadline:  # wait until the swarm is up: emulator + 3 agents, one of them flying
+            kids = children_of(p.pid)
+            logs = list(out.glob("episodes/000_*/agent*.log"))
+            if len(kids) >= 4 and any("-> flying" in f.read_text() for f in logs):
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail(f"swarm never flew: {kids}")
+        p.send_signal(sig)
+        assert p.wait(30) == 130
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert "every child stopped" in p.stderr.read()
+    time.sleep(0.2)
+    assert not [k for k in kids if alive(k)], "orphans left behind"
+    assert port_free(hub, socket.SOCK_STREAM)
