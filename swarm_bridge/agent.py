@@ -130,7 +130,7 @@ class Agent:
         self.altitude_target = math.nan
         self.last_action: np.ndarray | None = None
         self.latency_s: deque[float] = deque(maxlen=200_000)  # LOCAL_POSITION_NED arrival -> setpoint sent
-        self.tick_wall: deque[float] = deque(maxlen=200_000)  # perf_counter of each control tick
+        self.tick_wall: deque[float] = deque(maxlen=200_000)  # perf_counter of each policy tick's state arrival
         self._next_tick_ms: float | None = None
         self._prestream_from_ms: float | None = None
         self._prestream_sent = 0
@@ -356,7 +356,6 @@ class Agent:
             return
         on_bus = self.bus.session is not None  # a dead bus masks us to our teammates; it does not stop this vehicle
         self.ticks += 1
-        self.tick_wall.append(arrived)
         now = st.t_ms
         rng, brg, sensor_fresh = st.proximity_now(now, self.sensor_stale_ms)
         s4 = st.world_state()
@@ -375,9 +374,7 @@ class Agent:
         flags |= FLAG_POLICY if flying else 0
         flags |= FLAG_HOLDING if self.state == State.HOLDING else 0
         self.seq += 1
-        if z is not None and on_bus:
-            self.bus.publish_obs(ObsSample(self.cfg.uav_id, self.role, self.seq, int(now), z.astype(np.float32), flags))
-        if flying:
+        if flying:  # the setpoint goes out first; the bus traffic below is not on the state -> setpoint path
             self._act(z, leader, now, arrived)
         elif self.state in STREAMING_STATES and self.link.family.stream_before_mode:
             # PX4 only switches to OFFBOARD onto a live stream: "keep what you are doing" at the policy's min speed
@@ -388,6 +385,8 @@ class Agent:
                 return
             self.link.send_setpoint(sp)
             self._prestream_sent += 1
+        if z is not None and on_bus:
+            self.bus.publish_obs(ObsSample(self.cfg.uav_id, self.role, self.seq, int(now), z.astype(np.float32), flags))
         self._publish_status()
 
     def _act(self, z, leader, now: float, arrived: float) -> None:
@@ -411,6 +410,7 @@ class Agent:
             return
         self.link.send_setpoint(sp)
         self.latency_s.append(time.perf_counter() - arrived)
+        self.tick_wall.append(arrived)
         self.policy_ticks += 1
         self.last_action = action
 
