@@ -4,6 +4,7 @@ round trips, version refusal, malformed input counted, freshest-sample table wit
 from __future__ import annotations
 
 import socket
+from pathlib import Path
 import struct
 import time
 
@@ -89,3 +90,21 @@ def test_bus_keeps_the_freshest_sample_masks_stale_and_counts_malformed():
         a.close()
         b.close()
         gs.close()
+
+
+def test_agent_config_file_is_validated_with_file_and_key(tmp_path):
+    from swarm_bridge.config import ConfigError, load_agent_config
+
+    root = Path(__file__).resolve().parent.parent
+    cfg = load_agent_config(root / "configs" / "swarm" / "agent.toml")
+    assert cfg["rate_hz"] == 10.0 and cfg["setpoint"] == "velocity"
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[agent]\nrate_hz = 500\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml: \[agent\]\.rate_hz = 500 must be a number in \[1\.0, 100\.0\]"):
+        load_agent_config(bad)
+    bad.write_text("[agent]\nsetpoint = 'position'\n")
+    with pytest.raises(ConfigError, match="setpoint"):
+        load_agent_config(bad)
+    bad.write_text("[agent]\nwhat = 1\n")
+    with pytest.raises(ConfigError, match="not a known key"):
+        load_agent_config(bad)
