@@ -85,8 +85,11 @@ class ACMASAC(nn.Module):
         return torch.cat([a_l.unsqueeze(1), a_f], dim=1).numpy().astype(np.float64)
 
     # -- learning ------------------------------------------------------------------------------
-    def update(self, b: dict[str, torch.Tensor]) -> dict[str, float]:
-        """One SAC gradient step on a batch from StageReplay.sample."""
+    def update(self, b: dict[str, torch.Tensor], update_actor: bool = True) -> dict[str, float]:
+        """One SAC gradient step on a batch from StageReplay.sample.
+
+        `update_actor=False` steps the critic alone (the warm-up after a curriculum transfer, when
+        the critic is new and its gradients would only pull the transferred actors off course)."""
         c = self.cfg
         fm = b["fm"]
         fmf = fm.float()
@@ -112,6 +115,12 @@ class ACMASAC(nn.Module):
         loss_critic.backward()
         nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip, foreach=True)
         self.opt_critic.step()
+
+        if not update_actor:
+            with torch.no_grad():
+                torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), c.tau)
+            out = torch.stack([loss_q_l, loss_q_f, alpha[0], alpha[1], q_l.mean()]).detach().tolist()
+            return dict(zip(("loss_q_leader", "loss_q_follower", "alpha_leader", "alpha_follower", "q_leader"), out))
 
         # Actors: each role maximises its own Q with the other role's replayed action held fixed.
         # The critic's weights get no gradients here (requires_grad off), only the actions do.

@@ -57,6 +57,7 @@ class Trainer:
         self.np_rng = np.random.default_rng(cfg.run.seed)
         self.updates = self.transitions = self.episodes = 0
         self.wall_s = 0.0  # accumulated over sessions
+        self.actor_frozen_until = 0  # update count before which only the critic learns (post-transfer warm-up)
         self.finished = False
         self._make_env()
 
@@ -74,7 +75,7 @@ class Trainer:
         return {"version": 1, "config": self.cfg.to_dict(), "learner": self.learner.full_state(), "replay": self.replay.state_dict(),
                 "curriculum": self.curriculum.state_dict(), "env": self.env.state_dict(), "obs": self.obs,
                 "counters": {"updates": self.updates, "transitions": self.transitions, "episodes": self.episodes,
-                             "wall_s": self.wall_s, "finished": self.finished},
+                             "wall_s": self.wall_s, "finished": self.finished, "actor_frozen_until": self.actor_frozen_until},
                 "torch_rng": torch.get_rng_state(), "np_rng": self.np_rng.bit_generator.state, "commit": git_commit()}
 
     def save(self, name: str = CHECKPOINT) -> None:
@@ -92,6 +93,7 @@ class Trainer:
         c = s["counters"]
         self.updates, self.transitions, self.episodes, self.wall_s, self.finished = (
             c["updates"], c["transitions"], c["episodes"], c["wall_s"], c["finished"])
+        self.actor_frozen_until = c.get("actor_frozen_until", 0)
         torch.set_rng_state(s["torch_rng"])
         self.np_rng.bit_generator.state = s["np_rng"]
 
@@ -180,7 +182,7 @@ class Trainer:
                 if self.transitions >= r.warmup_transitions or cur.stage > 1:
                     for _ in range(r.updates_per_step):
                         batch = self.replay.sample(cur.stage, self.cfg.sac.batch_size, self.world.followers)
-                        metrics = self.learner.update(batch)
+                        metrics = self.learner.update(batch, update_actor=self.updates >= self.actor_frozen_until)
                         self.updates += 1
                 now = time.monotonic()
                 if now - last_log >= r.log_every_s:
@@ -249,6 +251,7 @@ class Trainer:
             return
         print(f"[train] stage {done_stage} -> {cur.stage} ({cur.world}): actors and alphas kept, critics re-initialised", flush=True)
         self.learner.transfer()
+        self.actor_frozen_until = self.updates + self.cfg.run.critic_warmup_updates
         self._make_env()
         self.save()
 

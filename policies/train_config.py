@@ -29,6 +29,7 @@ class RunConfig:
     threads: int = 2
     replay_capacity: int = 50000
     algorithm: str = "acmasac"
+    critic_warmup_updates: int = 1000  # after each stage change, critic-only updates before the actors learn again
 
 
 @dataclass

@@ -322,3 +322,20 @@ def test_act_is_eval_mode_and_masks_absent_followers():
     assert m.training  # mode restored
     assert np.all(a1[:, 1:][~fm] == 0)
     assert np.all(np.abs(a1) < 1)
+
+
+def test_critic_warmup_update_leaves_actors_and_alphas_alone():
+    torch.manual_seed(0)
+    rep = StageReplay(1, 256, MAXF, D)
+    rng = np.random.default_rng(1)
+    zl, zf, fm, al, af = (t.numpy() for t in observations(200, MAXF, D, seed=4))
+    rep.add(1, {"zl": zl, "zf": zf, "fm": fm, "al": al, "af": af * fm[..., None], "rl": rng.normal(0, 50, 200),
+                "rf": rng.normal(0, 50, (200, MAXF)) * fm, "nzl": zl + 1, "nzf": zf + 1, "nfm": fm,
+                "term": np.zeros(200, np.float32)})
+    m = ACMASAC(SACConfig(profile="paper", batch_size=64))
+    before = copy.deepcopy(m.state_dict())
+    metrics = m.update(rep.sample(1, 64, MAXF), update_actor=False)
+    assert all(np.isfinite(v) for v in metrics.values())
+    after = m.state_dict()
+    changed = {k.split(".")[0] for k in after if not torch.equal(after[k], before[k])}
+    assert changed == {"critic", "critic_target"}
