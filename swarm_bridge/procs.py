@@ -52,8 +52,6 @@ class Child:
             except subprocess.TimeoutExpired:
                 self._signal_group(signal.SIGKILL)
                 self.proc.wait(5.0)
-        # reap whatever else the group started; nothing of ours outlives its group leader
-        self._signal_group(signal.SIGKILL, quiet=True)
         if self.proc.stdout is not None:
             self.proc.stdout.close()
         if self._log is not None:
@@ -61,12 +59,13 @@ class Child:
             self._log = None
         return self.proc.returncode
 
-    def _signal_group(self, sig: int, quiet: bool = False) -> None:
+    def _signal_group(self, sig: int) -> None:
+        if self.proc.returncode is not None:
+            return  # reaped: its group id may already belong to someone else
         try:
             os.killpg(self.pid, sig)
         except (ProcessLookupError, PermissionError):
-            if not quiet:
-                pass
+            pass
 
     def log_tail(self, lines: int = 15) -> str:
         if self.log_path is None or not self.log_path.exists():
