@@ -67,6 +67,7 @@ class SitlOptions:
     stale_s: float = 0.5
     plots: bool = True
     quiet: bool = False
+    start: str = "spawn"  # "spawn": flying start at the spawn state, as the simulator; "hover": from take-off hover
 
 
 @dataclass
@@ -119,6 +120,8 @@ class SitlRun:
                 "--truth-log", str(truth)]
         if o.episode_steps is not None:
             argv += ["--episode-steps", str(o.episode_steps)]
+        if o.start == "spawn":
+            argv += ["--start-at-spawn-state"]
         emu = self.children.start("emulator", argv, ep_dir / "emulator.log", stdout_pipe=True)
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
@@ -293,6 +296,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--altitude-step", type=float, default=2.0)
     p.add_argument("--leader-lost-s", type=float, default=1.0, help="agents' leader-lost bound (vehicle time)")
     p.add_argument("--stale-s", type=float, default=0.5, help="agents' teammate staleness bound (vehicle time)")
+    p.add_argument("--start", choices=("spawn", "hover"), default="spawn",
+                   help="episode start: 'spawn' = flying start at the world's spawn state, speed included, as the simulator "
+                        "starts (default); 'hover' = from where take-off left each vehicle, at v_min")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     p.add_argument("--quiet", action="store_true")
     return p
@@ -313,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     opts = SitlOptions(world=a.world, policy=a.policy, episodes=a.episodes, speed=a.speed, out=Path(a.out), seed=a.seed,
                        flavour=a.flavour, setpoint=a.setpoint, telemetry_hz=a.telemetry_hz,
                        episode_steps=a.episode_steps, altitude_base=a.altitude_base, altitude_step=a.altitude_step,
-                       leader_lost_s=a.leader_lost_s, stale_s=a.stale_s, plots=not a.no_plots, quiet=a.quiet)
+                       leader_lost_s=a.leader_lost_s, stale_s=a.stale_s, plots=not a.no_plots, quiet=a.quiet, start=a.start)
     try:
         run = SitlRun(opts)
     except (ConfigError, ManifestError, ValueError, OSError) as exc:

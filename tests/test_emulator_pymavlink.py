@@ -308,3 +308,25 @@ def test_leader_flown_into_an_obstacle_ends_the_episode(make):
         c.stream(0.05, **sp)
     assert emu.truth_records[-1]["outcome"] == LEADER_COLLISION
     c.recv(("STATUSTEXT",), timeout=2.0, cond=lambda t: "leader_collision" in t.text)
+
+
+def test_flying_start_puts_every_vehicle_at_its_spawn_state(make):
+    """--start-at-spawn-state: the episode's step 0 is the world's spawn, speed included, as in the simulator."""
+    emu = make(flavour="px4", world="world2", vehicles=2, episode_steps=5, start_at_spawn_state=True)
+    spawn = [(v["x"], v["y"], v["spawn_speed"], v["psi"]) for v in emu.ready_info["vehicles"]]
+    clients = [Client(port_of(emu, i), sysid=i + 1) for i in range(2)]
+    for i, c in enumerate(clients):
+        take_off(c, "px4", emu, i)
+    for c in clients:
+        enter_setpoint_mode(c, "px4", mask=VEL_TRACK, vn=0.0, ve=12.0)
+    end = time.monotonic() + 4
+    while not emu.episode.finished and time.monotonic() < end:
+        for c in clients:
+            c.setpoint(mask=VEL_TRACK, vn=0.0, ve=12.0)
+            c.drain()
+        time.sleep(0.05)
+    first = emu.truth_records[0]
+    assert first["step"] == 0
+    for rec, (x, y, v, psi) in zip(first["vehicles"], spawn):
+        assert (rec["x"], rec["y"], rec["psi"]) == pytest.approx((x, y, psi), abs=1e-9)
+        assert rec["v"] == pytest.approx(v, abs=1e-9) and v > 10.0 - 1e-9

@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="geodetic position of the world origin")
     p.add_argument("--truth-log", default=None, help="ground-truth JSON-lines log")
     p.add_argument("--episode-steps", type=int, default=None, help="step limit (default: the world's)")
+    p.add_argument("--start-at-spawn-state", action="store_true",
+                   help="flying start: when the episode clock starts, vehicles take their spawn state (speed included), as in the simulator")
     p.add_argument("--signing-key", default=None, help="key file (32 bytes, 64 hex, or passphrase); {sysid} allowed")
     p.add_argument("--allow-unsigned", action="store_true", help="with --signing-key, accept unsigned frames too")
     return p
@@ -58,7 +60,7 @@ def config_from_args(a: argparse.Namespace) -> EmulatorConfig:
         gcs_port=a.gcs_port, gcs_bind_base=a.gcs_bind_base, tick_hz=a.tick_hz, telemetry_hz=a.telemetry_hz,
         rates=dict(a.rate), altitude_base=a.altitude_base, altitude_step=a.altitude_step,
         home=Geodetic(*a.home) if a.home else Geodetic(), truth_log=a.truth_log, episode_steps=a.episode_steps,
-        signing_key=a.signing_key, allow_unsigned=a.allow_unsigned,
+        signing_key=a.signing_key, allow_unsigned=a.allow_unsigned, start_at_spawn_state=a.start_at_spawn_state,
     )
 
 

@@ -68,6 +68,10 @@ class EmulatorConfig:
     home: Geodetic = field(default_factory=Geodetic)
     truth_log: str | Path | None = None
     episode_steps: int | None = None  # default: the world's
+    # A flying start: when the episode clock starts, every vehicle takes its spawn state (the few
+    # decimetres it drifted during take-off undone, and the spawn speed instead of v_min), so the
+    # episode begins exactly as the simulator's does. Off by default: a real vehicle starts from hover.
+    start_at_spawn_state: bool = False
     signing_key: bytes | str | Path | None = None  # 32-byte key, or a key file ({sysid} for one per vehicle)
     allow_unsigned: bool = False
 
@@ -355,7 +359,10 @@ class Emulator:
         ep = self.episode
         if not ep.finished:
             all_flying = ep.started or all(s.vehicle.flying_setpoints(now_wall) for s in self.sessions)
+            was_started = ep.started
             ep.advance(dt, self.emu_time, all_flying)
+            if ep.started and not was_started and self.config.start_at_spawn_state:
+                self.state = self.spawn.states.copy()
             if ep.due(self.emu_time):
                 truths = [VehicleTruth(s.vehicle.sysid, "leader" if s.vehicle.role == LEADER else "follower",
                                        *(float(a) for a in self.state[s.vehicle.index]), s.vehicle.altitude,
