@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Ship a trained policy: export it, score it on world1..world5 (100 unseen episodes each) through
+# onnxruntime, record the scores in its manifest, and write the training curve and the robustness
+# sweep beside it. Usage: scripts/ship_policy.sh RUN_DIR OUT_DIR [EPISODES]
+set -euo pipefail
+run=${1:?run folder}; out=${2:?output folder}; episodes=${3:-100}
+bin=$(dirname "$0")/../.venv/bin
+tmp=$(mktemp -d)
+trap 'rm -rf "$tmp"' EXIT
+"$bin/swarm-export" --checkpoint "$run/checkpoint.pt" --out "$tmp/policy"
+"$bin/swarm-eval" --policy "$tmp/policy" --world world1,world2,world3,world4,world5 --episodes "$episodes" --seed 0 \
+    --json "$tmp/eval.json" --plot "$tmp/trajectory.png" --metrics-plot "$tmp/metrics.png"
+"$bin/swarm-export" --checkpoint "$run/checkpoint.pt" --out "$out" --evaluation "$tmp/eval.json"
+cp "$tmp/eval.json" "$out/eval.json"
+cp "$tmp"/trajectory_world*.png "$tmp/metrics.png" "$out/"
+for p in 0.1 0.2 0.3 0.5; do
+    "$bin/swarm-eval" --policy "$out" --world world5 --episodes "$episodes" --seed 0 --p-drop "$p" --json "$tmp/drop_$p.json"
+done
+"$bin/python" - "$out" "$tmp" <<'PY'
+import json, sys
+from pathlib import Path
+out, tmp = Path(sys.argv[1]), Path(sys.argv[2])
+ev = json.loads((out / "eval.json").read_text())
+rows = {"0.0": ev["world5"]} | {p: json.loads((tmp / f"drop_{p}.json").read_text()) for p in ("0.1", "0.2", "0.3", "0.5")}
+(out / "robustness_world5.json").write_text(json.dumps({p: {k: s[k] for k in ("sr", "sr_ci", "fkr", "fkr_ci", "episodes")} for p, s in rows.items()}, indent=2))
+from sim.plotting import plot_metrics
+plot_metrics({f"p_drop {p}": s for p, s in rows.items()}, out / "robustness_world5.png", title="world5, teammate updates dropped (masked)")
+PY
+"$bin/python" -m policies.curves "$run" --out "$out/training_curve.png"
+mkdir -p "$out/training"
+for f in config.json curriculum.json resumes.jsonl; do [ -f "$run/$f" ] && cp "$run/$f" "$out/training/"; done
+cat > "$out/COMMAND.md" <<TXT
+# How this policy was produced
+
+\`\`\`bash
+$(cat "$run/command.txt" 2>/dev/null || echo "swarm-train --config <see training/config.json> --out $run")
+scripts/ship_policy.sh $run $out $episodes
+\`\`\`
+
+Training resumes (each session's command line, with overrides) are in \`training/resumes.jsonl\`.
+TXT
+echo "shipped $out"
