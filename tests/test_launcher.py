@@ -16,7 +16,9 @@ from pathlib import Path
 import pytest
 
 POLICY = Path(__file__).parent / "data" / "policy_smoke"
+SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "pretrained" / "acmasac"  # what the README's main job flies
 CMD = [sys.executable, "-m", "swarm_bridge.launcher", "--policy", str(POLICY), "--altitude-base", "5", "--altitude-step", "1"]
+MAIN = [sys.executable, "-m", "swarm_bridge.launcher", "--policy", str(SHIPPED), "--world", "world5"]
 EVAL_KEYS = {"sr", "sr_ci", "fkr", "fkr_ci", "fkr_per_follower", "smt", "mean_success_length", "episodes", "world"}
 
 
@@ -59,13 +61,14 @@ def port_free(port: int, kind: int) -> bool:
 
 
 def test_main_command_scores_plots_and_leaves_nothing_behind(tmp_path):
+    """The README's main job (shipped policy, world5, six agents), cut to one short episode."""
     out = tmp_path / "sitl"
-    r = subprocess.run(CMD + ["--world", "world1", "--episodes", "1", "--speed", "10", "--episode-steps", "60",
-                              "--out", str(out)], capture_output=True, text=True, timeout=120)
+    r = subprocess.run(MAIN + ["--episodes", "1", "--speed", "10", "--episode-steps", "60", "--out", str(out)],
+                       capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stdout + r.stderr
     assert re.search(r"episode 1/1 seed \d+: \w+ after \d+ steps", r.stdout), r.stdout
     doc = json.loads((out / "summary.json").read_text())
-    assert EVAL_KEYS <= set(doc) and doc["episodes"] == 1 and doc["world"] == "world1" and not doc["errors"]
+    assert EVAL_KEYS <= set(doc) and doc["episodes"] == 1 and doc["world"] == "world5" and not doc["errors"]
     from sim.seeds import eval_episode_seeds
     rec = doc["records"][0]
     assert rec["seed"] == eval_episode_seeds(0, 1)[0]  # the episode swarm-eval --seed 0 flies first
