@@ -94,6 +94,10 @@ class Trainer:
         self.updates, self.transitions, self.episodes, self.wall_s, self.finished = (
             c["updates"], c["transitions"], c["episodes"], c["wall_s"], c["finished"])
         self.actor_frozen_until = c.get("actor_frozen_until", 0)
+        saved_warmup = s["config"]["run"].get("critic_warmup_updates", 1000)
+        if self.actor_frozen_until and saved_warmup != self.cfg.run.critic_warmup_updates:
+            # a resume that changes the warm-up applies it to the stage in progress too
+            self.actor_frozen_until += self.cfg.run.critic_warmup_updates - saved_warmup
         torch.set_rng_state(s["torch_rng"])
         self.np_rng.bit_generator.state = s["np_rng"]
 
