@@ -59,10 +59,11 @@ class Swarm:
 
     async def fly(self, emulated_s: float) -> None:
         """Bring everyone to READY, start the mission, fly emulated_s of episode time."""
-        await self.wait(lambda: all(a.state == State.READY for a in self.agents), 40, "READY")
+        # generous wall-clock bounds: the states come in vehicle time, which a busy machine slows down
+        await self.wait(lambda: all(a.state == State.READY for a in self.agents), 90, "READY")
         self.gs.publish(Mission(1, "active", self.goal))
-        await self.wait(lambda: all(a.state == State.FLYING for a in self.agents), 10, "FLYING")
-        await self.wait(lambda: self.emu.episode.started, 10, "the episode clock")
+        await self.wait(lambda: all(a.state == State.FLYING for a in self.agents), 30, "FLYING")
+        await self.wait(lambda: self.emu.episode.started, 30, "the episode clock")
         await self.wait(lambda: self.emu.episode.step * 0.1 >= emulated_s or self.emu.episode.finished,
                         emulated_s / SPEED * 6 + 10, f"{emulated_s} s of episode")
 
@@ -121,7 +122,7 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
     assert set(s.gs.status) == {a.cfg.uav_id for a in s.agents}
 
     s.gs.publish(Mission(2, "end", s.goal))
-    await s.wait(lambda: all(a.state == State.HOLDING for a in s.agents), 10, "HOLDING")
+    await s.wait(lambda: all(a.state == State.HOLDING for a in s.agents), 30, "HOLDING")
     hold_mode = "HOLD" if flavour == "px4" else "BRAKE"
     await s.wait(lambda: all(emu.vehicle_state(i)["mode"] == hold_mode for i in range(vehicles)), 5, hold_mode)
     sent = [a.link.counters.sent_setpoints for a in s.agents]

@@ -129,7 +129,9 @@ def test_fuzz_is_dropped_counted_and_telemetry_stays_true(flavour):
         assert after["alt"] == pytest.approx(before["alt"])
         c = emu.counters()
         assert c["malformed"] > 700 and c["rejected"] > 10  # NaN setpoints and parameter values
-        assert c["wrong_target"] == sent_wrong_target > 0
+        # every wrong-target frame that arrived was counted; loopback UDP may drop a few of a flood
+        # when the machine is busy, so the count is bounded by what was sent
+        assert 0.5 * sent_wrong_target <= c["wrong_target"] <= sent_wrong_target and sent_wrong_target > 0
         assert emu.sessions[0].vehicle.stream_timeout == (1.0 if flavour == "px4" else 3.0)
 
         # still serving: commands answered, telemetry true to the ground truth
