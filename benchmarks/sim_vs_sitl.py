@@ -6,8 +6,9 @@ per world and the gap in percentage points.
         [--worlds world1 world2 world3 world4 world5] [--seed 0] [--out runs/sim_vs_sitl]
 
 Bar: |gap| <= 5 pp in SR and in FKR on world1..world5 with >= 20 episodes each. Also reported: how often the two
-agree on an episode's outcome, and the SITL start speeds (the simulator starts from the spawn speed; the emulated
-multirotors start from hover and enter the policy at the role's minimum speed). Last line: JSON."""
+agree on an episode's outcome, and the SITL start speeds (swarm-sitl's default flying start puts every vehicle at its
+spawn state, speed included, when the episode clock starts, as the simulator starts; `--start hover` would start
+from take-off hover at the role's minimum speed). Last line: JSON."""
 
 from __future__ import annotations
 
