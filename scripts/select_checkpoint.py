@@ -21,9 +21,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--worlds", nargs="+", default=["world5", "world3"])
     ap.add_argument("--episodes", type=int, default=40)
     ap.add_argument("--seed", type=int, default=1, help="validation seed (the shipped reports use seed 0)")
+    ap.add_argument("--candidates", nargs="+", help="checkpoint files (default: the run's stage*.pt, snaps/*.pt, checkpoint.pt)")
     args = ap.parse_args(argv)
     run = Path(args.run)
-    cands = sorted(run.glob("stage*.pt")) + sorted((run / "snaps").glob("*.pt")) + [run / "checkpoint.pt"]
+    cands = [Path(c) for c in args.candidates] if args.candidates else \
+        sorted(run.glob("stage*.pt")) + sorted((run / "snaps").glob("*.pt")) + [run / "checkpoint.pt"]
     rows = []
     for c in cands:
         pol = load_policy(c)
