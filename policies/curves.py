@@ -33,7 +33,8 @@ def load_episodes(run: Path) -> dict[str, np.ndarray]:
     return cols
 
 
-def plot_training_curve(run: str | Path, path: str | Path | None = None, window: int = 50) -> Path:
+def plot_training_curve(run: str | Path, path: str | Path | None = None, window: int = 50, mark_episode: int | None = None) -> Path:
+    """Plot RUN/episodes.csv; `mark_episode` draws where the shipped checkpoint was taken."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -54,6 +55,10 @@ def plot_training_curve(run: str | Path, path: str | Path | None = None, window:
         ax.grid(alpha=0.3)
         for change in np.flatnonzero(np.diff(ep["stage"]) != 0):
             ax.axvline(x[change + 1], color="tab:red", lw=0.8, ls="--")
+    if mark_episode is not None:
+        for ax in axes:
+            ax.axvline(mark_episode, color="tab:green", lw=1.5)
+        axes[1].text(mark_episode, 1.0, " shipped checkpoint", fontsize=7, va="top", color="tab:green")
     for change in np.flatnonzero(np.diff(ep["stage"]) != 0):
         axes[0].text(x[change + 1], axes[0].get_ylim()[1], f" stage {int(ep['stage'][change + 1])}", fontsize=7, va="top", color="tab:red")
     axes[1].set_ylim(-0.05, 1.05)
@@ -75,8 +80,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("run", help="a swarm-train run folder")
     ap.add_argument("--out", help="PNG path (default RUN/training_curve.png)")
     ap.add_argument("--window", type=int, default=50)
+    ap.add_argument("--mark-episode", type=int, help="draw a line where the shipped checkpoint was taken")
     args = ap.parse_args(argv)
-    print(plot_training_curve(args.run, args.out, args.window))
+    print(plot_training_curve(args.run, args.out, args.window, args.mark_episode))
     return 0
 
 
