@@ -12,8 +12,17 @@ trap 'rm -rf "$tmp"' EXIT
 "$bin/swarm-eval" --policy "$tmp/policy" --world world1,world2,world3,world4,world5 --episodes "$episodes" --seed 0 \
     --json "$tmp/eval.json" --plot "$tmp/trajectory.png" --metrics-plot "$tmp/metrics.png"
 "$bin/swarm-export" --checkpoint "$ckpt" --out "$out" --evaluation "$tmp/eval.json"
-cp "$tmp/eval.json" "$out/eval.json"
-cp "$tmp"/trajectory_world*.png "$tmp/metrics.png" "$out/"
+cp "$tmp"/trajectory_world*.png "$out/"
+"$bin/python" - "$out" "$tmp/eval.json" <<'PY'
+import json, sys
+from pathlib import Path
+from sim.plotting import plot_metrics
+out, ev = Path(sys.argv[1]), json.loads(Path(sys.argv[2]).read_text())
+for s in ev.values():
+    s["policy"] = str(out)  # it was scored as a temporary export of the same graphs
+(out / "eval.json").write_text(json.dumps(ev, indent=2))
+plot_metrics(ev, out / "metrics.png", title=f"{out} on world1..world5 (p_drop=0)")
+PY
 for p in 0.1 0.2 0.3 0.5; do
     "$bin/swarm-eval" --policy "$out" --world world5 --episodes "$episodes" --seed 0 --p-drop "$p" --json "$tmp/drop_$p.json"
 done
