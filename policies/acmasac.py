@@ -7,7 +7,7 @@ critic weight gradients skipped in the actor step, batches padded only to the st
 from __future__ import annotations
 
 import copy
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from sim.seeds import EVAL_SEED_BASE, eval_slot_seeds
-from sim.contract import FOLLOWER, LEADER, unscale_action
+from sim.contract import unscale_action
 from sim.env import BatchedSwarmEnv
 from sim.metrics import EpisodeCollector
 from sim.policy_runtime import OnnxSwarmPolicy

@@ -19,7 +19,7 @@ from sim.contract import (
     FOLLOWER, LEADER, follower_observation, leader_observation, min_last_axis, nearest_obstacle_distance, obstacle_geometry, scale_action,
     sensor_reading, step_dynamics,
 )
-from sim.events import RUNNING, TRUNCATED, step_events
+from sim.events import TRUNCATED, step_events
 from sim.rewards import follower_reward, leader_reward
 from sim.scenario import Scenario, move_obstacles, spawn
 from sim.worlds import WorldConfig, load_world

@@ -119,6 +119,16 @@ def enter_setpoint_mode(c: Client, flavour: str, **sp):
     assert c.command(176, 1, 6) == 0 if flavour == "px4" else c.command(176, 1, AP_GUIDED) == 0
 
 
+def stream_until_episode_end(emu, clients, seconds: float = 4.0):
+    """Keep every client's velocity setpoint stream alive until the episode ends (or time runs out)."""
+    end = time.monotonic() + seconds
+    while not emu.episode.finished and time.monotonic() < end:
+        for c in clients:
+            c.setpoint(mask=VEL_TRACK, vn=0.0, ve=12.0)
+            c.drain()
+        time.sleep(0.05)
+
+
 def sample(c: Client):
     """(t emulated s, x, y, v, psi) from one LOCAL_POSITION_NED (world frame through the contract)."""
     lp = c.recv(("LOCAL_POSITION_NED",))
@@ -274,12 +284,7 @@ def test_episode_clock_waits_for_every_vehicle_then_truncates(make, tmp_path):
     clients[0].stream(0.3, mask=VEL_TRACK, vn=0.0, ve=12.0)
     assert not emu.episode.started and emu.episode.active_obstacles().tolist() == obstacles0  # one vehicle is not flying
     enter_setpoint_mode(clients[1], "px4", mask=VEL_TRACK, vn=0.0, ve=12.0)
-    end = time.monotonic() + 4
-    while not emu.episode.finished and time.monotonic() < end:
-        for c in clients:
-            c.setpoint(mask=VEL_TRACK, vn=0.0, ve=12.0)
-            c.drain()
-        time.sleep(0.05)
+    stream_until_episode_end(emu, clients)
     recs = emu.truth_records
     assert emu.episode.finished and recs[-1]["outcome"] == TRUNCATED and recs[-1]["step"] == 20
     assert [r["step"] for r in recs] == list(range(21))
@@ -319,12 +324,7 @@ def test_flying_start_puts_every_vehicle_at_its_spawn_state(make):
         take_off(c, "px4", emu, i)
     for c in clients:
         enter_setpoint_mode(c, "px4", mask=VEL_TRACK, vn=0.0, ve=12.0)
-    end = time.monotonic() + 4
-    while not emu.episode.finished and time.monotonic() < end:
-        for c in clients:
-            c.setpoint(mask=VEL_TRACK, vn=0.0, ve=12.0)
-            c.drain()
-        time.sleep(0.05)
+    stream_until_episode_end(emu, clients)
     first = emu.truth_records[0]
     assert first["step"] == 0
     for rec, (x, y, v, psi) in zip(first["vehicles"], spawn):

@@ -7,7 +7,6 @@ from __future__ import annotations
 import math
 import time
 
-from sim.emulator.mavlink import mavlink
 from sim.emulator.params import ParamTable
 
 FTP_NAK = 129

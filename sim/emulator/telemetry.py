@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from sim.contract import (OBSTACLE_SECTORS, SECTOR_WIDTH_DEG, SENSOR_MAX_CM, SENSOR_MIN_CM, obstacle_distance_sectors,
+from sim.contract import (SECTOR_WIDTH_DEG, SENSOR_MAX_CM, SENSOR_MIN_CM, obstacle_distance_sectors,
                           turn_rate_to_ned, world_to_ned, world_velocity_to_ned)
 from sim.emulator.mavlink import mavlink
 from sim.emulator.vehicle import Vehicle

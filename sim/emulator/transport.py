@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import socket
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from sim.emulator.mavlink import AUTOPILOT_COMPONENT, mavlink
 from sim.emulator.signing import SigningPolicy, signing_timestamp
