@@ -117,8 +117,7 @@ class ACMASAC(nn.Module):
         self.opt_critic.step()
 
         if not update_actor:
-            with torch.no_grad():
-                torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), c.tau)
+            self._soft_update_target()
             out = torch.stack([loss_q_l, loss_q_f, alpha[0], alpha[1], q_l.mean()]).detach().tolist()
             return dict(zip(("loss_q_leader", "loss_q_follower", "alpha_leader", "alpha_follower", "q_leader"), out))
 
@@ -147,11 +146,14 @@ class ACMASAC(nn.Module):
         loss_alpha.backward()
         self.opt_alpha.step()
 
-        with torch.no_grad():
-            tgt = list(self.critic_target.parameters())
-            torch._foreach_lerp_(tgt, list(self.critic.parameters()), c.tau)
+        self._soft_update_target()
         out = torch.stack([loss_q_l, loss_q_f, loss_pi_l, loss_pi_f, alpha[0], alpha[1], q_l.mean(), -lp_l.mean()]).detach()
         return dict(zip(UPDATE_METRICS, out.tolist()))
+
+    @torch.no_grad()
+    def _soft_update_target(self) -> None:
+        """theta_target <- theta_target + tau (theta - theta_target), all tensors in one fused call."""
+        torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.cfg.tau)
 
     # -- persistence ---------------------------------------------------------------------------
     def full_state(self) -> dict:
