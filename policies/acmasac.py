@@ -172,3 +172,13 @@ class ACMASAC(nn.Module):
         self.opt_actor.load_state_dict(s["opt_actor"])
         self.opt_critic.load_state_dict(s["opt_critic"])
         self.opt_alpha.load_state_dict(s["opt_alpha"])
+        # Adam keeps the learning rate in its state; the configuration in force (a resume may
+        # change it with --set) is the one that counts.
+        for opt, lr in ((self.opt_actor, self.cfg.lr_actor), (self.opt_critic, self.cfg.lr_critic), (self.opt_alpha, self.cfg.lr_alpha)):
+            for group in opt.param_groups:
+                group["lr"] = lr
+
+    def policy_state(self) -> dict:
+        """What acting and export need (actors, temperatures, config): a snapshot a fraction of full_state's size."""
+        return {"cfg": self.cfg.to_dict(), "leader": self.leader.state_dict(), "follower": self.follower.state_dict(),
+                "log_alpha": self.log_alpha.detach().clone()}

@@ -81,6 +81,17 @@ class Trainer:
     def save(self, name: str = CHECKPOINT) -> None:
         save_atomic(self.state(), self.out / name)
 
+    def save_snapshot(self) -> Path:
+        """A policy-only snapshot, snaps/policy_u<updates>.pt: enough for swarm-eval, swarm-export and
+        scripts/select_checkpoint.py, without the replay (a full checkpoint is ~100 MB)."""
+        path = self.out / "snaps" / f"policy_u{self.updates:07d}.pt"
+        path.parent.mkdir(exist_ok=True)
+        save_atomic({"version": 1, "snapshot": True, "config": self.cfg.to_dict(), "learner": self.learner.policy_state(),
+                     "curriculum": self.curriculum.state_dict(), "commit": git_commit(),
+                     "counters": {"updates": self.updates, "transitions": self.transitions, "episodes": self.episodes,
+                                  "wall_s": self.wall_s}}, path)
+        return path
+
     def restore(self, s: dict) -> None:
         self.curriculum.load_state_dict(s["curriculum"])
         self._make_env()
@@ -155,7 +166,7 @@ class Trainer:
         self._open_logs()
         start = time.monotonic()
         wall0 = self.wall_s
-        last_ckpt = last_log = start
+        last_ckpt = last_log = last_snap = start
         upd_at_log, t_at_log = self.updates, start
         metrics: dict[str, float] = {}
         try:
@@ -199,6 +210,9 @@ class Trainer:
                 elif now - last_ckpt >= r.checkpoint_every_s:
                     self.save()
                     last_ckpt = now
+                if r.snapshot_every_s > 0 and now - last_snap >= r.snapshot_every_s:
+                    self.save_snapshot()
+                    last_snap = now
         finally:
             self.wall_s = wall0 + (time.monotonic() - start)
             self.save()
@@ -253,9 +267,14 @@ class Trainer:
             self.finished = True
             print(f"[train] final stage {done_stage} done", flush=True)
             return
-        print(f"[train] stage {done_stage} -> {cur.stage} ({cur.world}): actors and alphas kept, critics re-initialised", flush=True)
-        self.learner.transfer()
-        self.actor_frozen_until = self.updates + self.cfg.run.critic_warmup_updates
+        if self.cfg.run.critic_transfer == "reinit":
+            print(f"[train] stage {done_stage} -> {cur.stage} ({cur.world}): actors and alphas kept, critics re-initialised", flush=True)
+            self.learner.transfer()
+            self.actor_frozen_until = self.updates + self.cfg.run.critic_warmup_updates
+        else:
+            # (decision, run.critic_transfer = "keep") the attention critic takes any follower count,
+            # so the trained one carries over; with it no warm-up is needed.
+            print(f"[train] stage {done_stage} -> {cur.stage} ({cur.world}): actors, alphas and critics kept", flush=True)
         self._make_env()
         self.save()
 

@@ -30,6 +30,8 @@ class RunConfig:
     replay_capacity: int = 50000
     algorithm: str = "acmasac"
     critic_warmup_updates: int = 1000  # after each stage change, critic-only updates before the actors learn again
+    critic_transfer: str = "reinit"  # at a stage change: "reinit" the critics (the paper) or "keep" them (decision)
+    snapshot_every_s: float = 0.0  # > 0: a policy-only snapshot (actors, temperatures) in snaps/ this often
 
 
 @dataclass
@@ -44,6 +46,7 @@ class TrainConfig:
                 "curriculum": dataclasses.asdict(self.curriculum), "source": self.source}
 
 
+CRITIC_TRANSFERS = ("reinit", "keep")
 _POSITIVE = {"num_envs", "updates_per_step", "batch_size", "window", "threads", "replay_capacity"}
 _UNIT = {"gamma", "tau", "sr_threshold", "fkr_threshold", "rho_base", "rho_decay", "rho_min"}
 
@@ -71,6 +74,8 @@ def _coerce(source: str, table: str, key: str, default: Any, value: Any) -> Any:
             raise ConfigError(f"{where}: expected one of {list(PROFILES)}, got {value!r}")
         if key == "algorithm" and value not in ("acmasac", "cmasac", "amasac"):
             raise ConfigError(f"{where}: expected one of ['acmasac', 'cmasac', 'amasac'], got {value!r}")
+        if key == "critic_transfer" and value not in CRITIC_TRANSFERS:
+            raise ConfigError(f"{where}: expected one of {list(CRITIC_TRANSFERS)}, got {value!r}")
         return value
     if isinstance(default, tuple):
         if not isinstance(value, (list, tuple)) or not value:

@@ -158,6 +158,7 @@ def write(tmp_path, text):
     ("[curriculum]\nmax_episodes_per_stage = [1, 2]\n", "curriculum.max_episodes_per_stage"),
     ("[run]\nnum_envz = 4\n", "num_envz"),
     ("[runn]\nseed = 1\n", "runn"),
+    ("[run]\ncritic_transfer = 'sometimes'\n", "run.critic_transfer"),
 ])
 def test_config_errors_name_the_file_and_the_key(tmp_path, text, key):
     path = write(tmp_path, text)
@@ -230,3 +231,48 @@ def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
     assert proc.returncode == 0, text
     assert "stop requested" in text
     assert load(out / "checkpoint.pt")["counters"]["updates"] > 0
+
+
+@pytest.mark.parametrize("mode", ["reinit", "keep"])
+def test_critic_transfer_reinit_or_keep_at_a_stage_change(tmp_path, mode):
+    """At the stage change the critic is either re-made (the paper) or carried over (decision)."""
+    out = tmp_path / mode
+    assert train.main(["--config", CONFIG, "--out", str(out), "--smoke", "--max-updates", "25",
+                       "--set", "curriculum.max_episodes_per_stage=[1,1,1,1,1]", "--set", f'run.critic_transfer="{mode}"']) == 0
+    stage1 = load(out / "stage1.pt")["learner"]
+    # the trainer's state right after the change: rebuild it from stage1.pt and advance by hand
+    t = train.Trainer(build_train_config({k: v for k, v in load(out / train.CHECKPOINT)["config"].items() if k != "source"}),
+                      tmp_path / "probe")
+    t.restore(load(out / "stage1.pt"))
+    t._change_stage()
+    after = t.learner.critic.state_dict()
+    same = all(torch.equal(after[k], stage1["critic"][k]) for k in after)
+    assert same == (mode == "keep")
+    assert all(torch.equal(t.learner.leader.state_dict()[k], v) for k, v in stage1["leader"].items())
+
+
+def test_snapshots_are_small_and_load_for_evaluation_and_export(tmp_path):
+    from policies.evaluate import evaluate, load_policy
+    from policies.export import export_policy
+
+    out = tmp_path / "r"
+    assert train.main(["--smoke", "--out", str(out), "--max-updates", "30", "--set", "run.snapshot_every_s=0.01"]) == 0
+    snaps = sorted((out / "snaps").glob("policy_u*.pt"))
+    assert snaps, "no snapshot written"
+    snap = load(snaps[-1])
+    assert snap["snapshot"] and "replay" not in snap and "critic" not in snap["learner"]
+    assert snaps[-1].stat().st_size < (out / train.CHECKPOINT).stat().st_size / 2
+    summary, _ = evaluate(load_policy(snaps[-1]), "world1", 2, 0, progress=False, record_slots=0)
+    assert summary["episodes"] == 2
+    export_policy(snaps[-1], tmp_path / "exported")
+    assert (tmp_path / "exported" / "leader.onnx").exists() and (tmp_path / "exported" / "manifest.json").exists()
+
+
+def test_resume_applies_a_changed_learning_rate(tmp_path):
+    """Adam stores its lr; a resume with --set sac.lr_actor=... must use the new one."""
+    out = tmp_path / "r"
+    assert train.main(["--smoke", "--out", str(out), "--max-updates", "5"]) == 0
+    assert train.main(["--smoke", "--out", str(out), "--resume", "--max-updates", "8", "--set", "sac.lr_actor=3e-5"]) == 0
+    state = load(out / train.CHECKPOINT)
+    assert {g["lr"] for g in state["learner"]["opt_actor"]["param_groups"]} == {3e-5}
+    assert {g["lr"] for g in state["learner"]["opt_critic"]["param_groups"]} == {state["config"]["sac"]["lr_critic"]}
