@@ -215,7 +215,7 @@ class BatchedSwarmEnv:
 
         geometry = self._geometry()
         ev = step_events(self.leader, self.followers, self.follower_mask, self.goal, self.obstacles, self.obstacle_mask, geometry[0])
-        r_l = leader_reward(self.leader, self.followers, self.follower_mask, ev)
+        r_l = leader_reward(self.leader, self.followers, self.follower_mask, ev, self.world.leader_speed_match)
         r_f = follower_reward(self.leader, self.followers, self.follower_mask, ev)
         terminated = ev.terminated
         truncated = (self.t >= self.world.episode_steps) & ~terminated

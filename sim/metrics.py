@@ -110,6 +110,7 @@ def score_trajectory(
     outcome: int | str | None = None,
     obstacle_mask: np.ndarray | None = None,
     seed: int = -1,
+    leader_speed_match: str = "sum",
 ) -> EpisodeRecord:
     """Score one episode from its ground truth exactly as BatchedSwarmEnv accounts for it.
 
@@ -138,7 +139,7 @@ def score_trajectory(
     post = slice(1, None)  # the env evaluates events on the state after each step
     fm_t = np.broadcast_to(fm, (T, fm.size))
     ev = step_events(leader[post], followers[post], fm_t, goal[post], obstacles[post], np.broadcast_to(om, (T, om.size)))
-    r_l = leader_reward(leader[post], followers[post], fm_t, ev)
+    r_l = leader_reward(leader[post], followers[post], fm_t, ev, leader_speed_match)
     r_f = follower_reward(leader[post], followers[post], fm_t, ev)
     n_f = max(int(fm.sum()), 1)
     # cumsum adds in step order, like the env's running accumulators (np.sum would pair them up)

@@ -25,8 +25,11 @@ FOLLOWER_DISTANCE_COEF = -0.01
 FOLLOWER_SPEED_MATCH = 100.0
 
 
-def leader_reward(leader: np.ndarray, followers: np.ndarray, follower_mask: np.ndarray, ev: StepEvents) -> np.ndarray:
-    """R_L = r_g + r_o + r_e + r_f1 + r_s1, plus the breach penalty when the leader left the airspace."""
+def leader_reward(leader: np.ndarray, followers: np.ndarray, follower_mask: np.ndarray, ev: StepEvents,
+                  speed_match: str = "sum") -> np.ndarray:
+    """R_L = r_g + r_o + r_e + r_f1 + r_s1, plus the breach penalty when the leader left the airspace.
+
+    `speed_match`: r_s1 summed over the followers (the paper) or their "mean" (a world option)."""
     fm = np.asarray(follower_mask, dtype=bool)
     r_g = np.where(ev.d_goal < GOAL_RADIUS, GOAL_REWARD, GOAL_DISTANCE_COEF * ev.d_goal)
     r_o = np.where(ev.d_obs_leader < COLLISION_RADIUS, COLLISION_PENALTY,
@@ -38,6 +41,8 @@ def leader_reward(leader: np.ndarray, followers: np.ndarray, follower_mask: np.n
     r_f1 = np.where(max_d > FORMATION_RADIUS, FORMATION_SPREAD_COEF * max_d, 0.0)
     matched = (np.abs(leader[..., None, 2] - followers[..., 2]) < SPEED_MATCH_TOL) & fm
     r_s1 = LEADER_SPEED_MATCH * matched.sum(axis=-1)
+    if speed_match == "mean":
+        r_s1 = r_s1 / np.maximum(fm.sum(axis=-1), 1)
     r_breach = np.where(ev.leader_out, COLLISION_PENALTY, 0.0)
     return r_g + r_o + r_e + r_f1 + r_s1 + r_breach
 

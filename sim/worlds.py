@@ -57,6 +57,10 @@ class WorldConfig:
     follower_speed: Range = (10.0, 30.0)
     goal_x: Range = (466.0, 630.0)
     goal_y: Range = (400.0, 525.0)
+    # (decision, beyond the paper) r_s1, the leader's speed-match reward: "sum" over followers (the
+    # paper) or their "mean". The sum grows with the follower count until, at 4-5 followers, staying
+    # alive and matched outweighs reaching the goal (see the issue-3 notes); the mean keeps it at 1.
+    leader_speed_match: str = "sum"
     source: str = field(default="<defaults>", compare=False)
 
     @property
@@ -75,7 +79,8 @@ class WorldConfig:
 
 
 _FIELDS = {f.name: f for f in dataclasses.fields(WorldConfig) if f.name != "source"}
-_CHOICES = {"observation_profile": PROFILES, "obstacle_motion": ("dynamic", "static"), "follower_spawn": ("near", "far")}
+_CHOICES = {"observation_profile": PROFILES, "obstacle_motion": ("dynamic", "static"), "follower_spawn": ("near", "far"),
+            "leader_speed_match": ("sum", "mean")}
 _INT_BOUNDS = {"followers": (1, MAX_FOLLOWERS), "obstacles": (0, 64), "max_followers": (1, 64), "max_obstacles": (0, 64), "episode_steps": (1, 1_000_000)}
 _FLOAT_BOUNDS = {"noise_std": (0.0, 100.0), "obstacle_goal_clearance": (0.0, 1000.0), "obstacle_vehicle_clearance": (0.0, 1000.0),
                  "follower_edge_clearance": (0.0, 300.0), "follower_separation": (0.0, 100.0)}

@@ -102,3 +102,34 @@ def test_follower_collision_and_breach_penalties_go_to_that_follower_only():
     assert r_f[0] == pytest.approx(BASE_F)
     d = np.hypot(L0[0] - 5.0, L0[1] - 610.0)
     assert r_f[1] == pytest.approx(-0.01 * d - 500.0)
+
+
+def test_leader_speed_match_mean_option_averages_over_active_followers():
+    """world option leader_speed_match = "mean": r_s1 = matched / active followers (the paper sums)."""
+    lead = np.array([L0[0], L0[1], 15.0, 0.0])
+    fol = np.array([[L0[0] - 10.0, L0[1] + dy, v, 0.0] for dy, v in ((0.0, 15.0), (15.0, 15.5), (-15.0, 18.0), (30.0, 15.0))])
+    fm = np.array([True, True, True, False])  # 2 of the 3 active ones matched; the masked one never counts
+    ev = step_events(lead, fol, fm, np.array([L0[0] + 200.0, L0[1]]), np.zeros((0, 2)), np.ones(0, bool))
+    r_sum = leader_reward(lead, fol, fm, ev)
+    r_mean = leader_reward(lead, fol, fm, ev, speed_match="mean")
+    assert r_sum - r_mean == pytest.approx(2.0 - 2.0 / 3.0)
+    assert leader_reward(*_one_follower_scene(), speed_match="mean") == pytest.approx(BASE_L)  # one follower: same
+
+
+def _one_follower_scene():
+    lead = np.array([L0[0], L0[1], 15.0, 0.0])
+    fol = np.array([[L0[0] - 10.0, L0[1], 15.0, 0.0]])
+    fm = np.array([True])
+    return lead, fol, fm, step_events(lead, fol, fm, np.array([L0[0] + 200.0, L0[1]]), np.zeros((0, 2)), np.ones(0, bool))
+
+
+def test_env_and_score_trajectory_apply_the_world_option():
+    from sim.env import BatchedSwarmEnv
+
+    rewards = {}
+    for world in ("world5", "world5_meanmatch"):
+        env = BatchedSwarmEnv(world, 8)
+        env.reset(seed=3)
+        rewards[world] = env.step(np.zeros((8, 6, 2))).reward_leader
+    diff = rewards["world5"] - rewards["world5_meanmatch"]
+    assert np.all(diff >= -1e-9) and np.any(diff > 0.5)  # same spawns; only r_s1 differs, sum >= mean

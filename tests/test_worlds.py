@@ -40,6 +40,7 @@ def _write(tmp_path, body: str):
     ('obstacle_speed = [-1.0, 3.0]\n', "obstacle_speed", "non-negative speeds"),
     ('noise_std = true\n', "noise_std", "a number"),
     ('followers = 6\n', "max_followers", "at least followers = 6"),
+    ('leader_speed_match = "median"\n', "leader_speed_match", "one of ['sum', 'mean']"),
 ])
 def test_validation_errors_name_file_key_and_expectation(tmp_path, body, key, expected):
     p = _write(tmp_path, body)
