@@ -75,13 +75,64 @@ def plot_training_curve(run: str | Path, path: str | Path | None = None, window:
     return path
 
 
+def load_snapshot_scores(run: Path) -> list[dict]:
+    """RUN/snapshot_scores.jsonl (scripts/watch_snapshots.py), sorted by update count."""
+    path = Path(run) / "snapshot_scores.jsonl"
+    if not path.exists():
+        raise ValueError(f"{path} does not exist: score the run's snapshots with scripts/watch_snapshots.py first")
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return sorted(rows, key=lambda r: r["updates"])
+
+
+def plot_snapshot_scores(runs: list[str | Path], path: str | Path, mark: tuple[str, int] | None = None) -> Path:
+    """Validation SR and FKR of each run's policy snapshots against gradient updates, one line per
+    run; `mark` = (run, updates) circles the snapshot that ships."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), dpi=110, sharex=True)
+    meta = None
+    for run in runs:
+        rows = load_snapshot_scores(Path(run))
+        meta = meta or rows[0]
+        u = [r["updates"] for r in rows]
+        for ax, key in zip(axes, ("sr", "fkr")):
+            ax.plot(u, [r[key] for r in rows], marker="o", ms=3, lw=1, label=Path(run).name)
+            if mark and Path(mark[0]).name == Path(run).name:
+                hit = [r for r in rows if r["updates"] == mark[1]]
+                if hit:
+                    ax.plot([mark[1]], [hit[0][key]], "o", ms=11, mfc="none", mec="tab:green", mew=2)
+    for ax, key, bar in zip(axes, ("SR", "FKR"), (0.9, 0.8)):
+        ax.axhline(bar, color="tab:red", lw=0.8, ls="--")
+        ax.set_ylabel(f"validation {key}")
+        ax.set_ylim(-0.05, 1.05)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    axes[-1].set_xlabel("gradient updates")
+    fig.suptitle(f"policy snapshots on {meta['world']}, validation seed {meta['seed']}, {meta['episodes']} episodes each "
+                 "(green circle: shipped)", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="swarm-train-curve", description=__doc__)
     ap.add_argument("run", help="a swarm-train run folder")
     ap.add_argument("--out", help="PNG path (default RUN/training_curve.png)")
     ap.add_argument("--window", type=int, default=50)
     ap.add_argument("--mark-episode", type=int, help="draw a line where the shipped checkpoint was taken")
+    ap.add_argument("--snapshots", nargs="*", metavar="RUN", help="instead: plot these runs' snapshot_scores.jsonl into --out")
+    ap.add_argument("--mark-snapshot", nargs=2, metavar=("RUN", "UPDATES"), help="with --snapshots: circle the shipped snapshot")
     args = ap.parse_args(argv)
+    if args.snapshots is not None:
+        mark = (args.mark_snapshot[0], int(args.mark_snapshot[1])) if args.mark_snapshot else None
+        print(plot_snapshot_scores([args.run] + args.snapshots, args.out or Path(args.run) / "snapshot_scores.png", mark))
+        return 0
     print(plot_training_curve(args.run, args.out, args.window, args.mark_episode))
     return 0
 

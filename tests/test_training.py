@@ -95,7 +95,7 @@ def test_resume_is_exact_across_stage_changes(tmp_path):
     cfg.write_text("\n".join(lines) + "\n")
 
     def run(out, updates, resume=False):
-        argv = ["--config", str(cfg), "--out", str(out), "--smoke", "--max-updates", str(updates)]
+        argv = ["--config", str(cfg), "--out", str(out), "--smoke", "--max-updates", str(updates), "--set", 'run.critic_transfer="reinit"']
         assert train.main(argv + (["--resume"] if resume else [])) == 0
         return load(out / train.CHECKPOINT)
 
@@ -276,3 +276,19 @@ def test_resume_applies_a_changed_learning_rate(tmp_path):
     state = load(out / train.CHECKPOINT)
     assert {g["lr"] for g in state["learner"]["opt_actor"]["param_groups"]} == {3e-5}
     assert {g["lr"] for g in state["learner"]["opt_critic"]["param_groups"]} == {state["config"]["sac"]["lr_critic"]}
+
+
+def test_snapshot_scores_plot_and_missing_scores_error(tmp_path):
+    from policies.curves import plot_snapshot_scores
+
+    run = tmp_path / "r"
+    run.mkdir()
+    with pytest.raises(ValueError, match="snapshot_scores.jsonl"):
+        plot_snapshot_scores([run], tmp_path / "x.png")
+    rows = [{"snapshot": f"policy_u{u:07d}.pt", "updates": u, "world": "world5", "seed": 1, "episodes": 40, "sr": sr, "fkr": 0.8}
+            for u, sr in ((300, 0.2), (100, 0.5), (200, 0.9))]
+    (run / "snapshot_scores.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    png = plot_snapshot_scores([run], tmp_path / "s.png", mark=(str(run), 200))
+    assert png.stat().st_size > 10_000
+    from policies.curves import load_snapshot_scores
+    assert [r["updates"] for r in load_snapshot_scores(run)] == [100, 200, 300]
