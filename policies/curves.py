@@ -75,9 +75,12 @@ def plot_training_curve(run: str | Path, path: str | Path | None = None, window:
     return path
 
 
+SNAPSHOT_SCORES = "snapshot_scores.jsonl"  # written by scripts/watch_snapshots.py into the run folder
+
+
 def load_snapshot_scores(run: Path) -> list[dict]:
     """RUN/snapshot_scores.jsonl (scripts/watch_snapshots.py), sorted by update count."""
-    path = Path(run) / "snapshot_scores.jsonl"
+    path = Path(run) / SNAPSHOT_SCORES
     if not path.exists():
         raise ValueError(f"{path} does not exist: score the run's snapshots with scripts/watch_snapshots.py first")
     rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]

@@ -74,9 +74,12 @@ class Trainer:
     def state(self) -> dict:
         return {"version": 1, "config": self.cfg.to_dict(), "learner": self.learner.full_state(), "replay": self.replay.state_dict(),
                 "curriculum": self.curriculum.state_dict(), "env": self.env.state_dict(), "obs": self.obs,
-                "counters": {"updates": self.updates, "transitions": self.transitions, "episodes": self.episodes,
-                             "wall_s": self.wall_s, "finished": self.finished, "actor_frozen_until": self.actor_frozen_until},
+                "counters": self._counters(),
                 "torch_rng": torch.get_rng_state(), "np_rng": self.np_rng.bit_generator.state, "commit": git_commit()}
+
+    def _counters(self) -> dict:
+        return {"updates": self.updates, "transitions": self.transitions, "episodes": self.episodes,
+                "wall_s": self.wall_s, "finished": self.finished, "actor_frozen_until": self.actor_frozen_until}
 
     def save(self, name: str = CHECKPOINT) -> None:
         save_atomic(self.state(), self.out / name)
@@ -87,9 +90,7 @@ class Trainer:
         path = self.out / "snaps" / f"policy_u{self.updates:07d}.pt"
         path.parent.mkdir(exist_ok=True)
         save_atomic({"version": 1, "snapshot": True, "config": self.cfg.to_dict(), "learner": self.learner.policy_state(),
-                     "curriculum": self.curriculum.state_dict(), "commit": git_commit(),
-                     "counters": {"updates": self.updates, "transitions": self.transitions, "episodes": self.episodes,
-                                  "wall_s": self.wall_s}}, path)
+                     "curriculum": self.curriculum.state_dict(), "commit": git_commit(), "counters": self._counters()}, path)
         return path
 
     def restore(self, s: dict) -> None:

@@ -16,16 +16,12 @@ import sys
 import time
 from pathlib import Path
 
+from policies.curves import SNAPSHOT_SCORES, load_snapshot_scores
 from policies.evaluate import evaluate, load_policy
-
-SCORES = "snapshot_scores.jsonl"
 
 
 def scored(run: Path) -> set[str]:
-    path = run / SCORES
-    if not path.exists():
-        return set()
-    return {json.loads(line)["snapshot"] for line in path.read_text().splitlines() if line.strip()}
+    return {r["snapshot"] for r in load_snapshot_scores(run)} if (run / SNAPSHOT_SCORES).exists() else set()
 
 
 def score_newest(run: Path, world: str, episodes: int, seed: int) -> dict | None:
@@ -38,7 +34,7 @@ def score_newest(run: Path, world: str, episodes: int, seed: int) -> dict | None
     row = {"snapshot": snap.name, "updates": int(snap.stem.split("_u")[1]), "world": world, "seed": seed,
            "episodes": episodes, "sr": summary["sr"], "fkr": round(summary["fkr"], 4),
            "causes": summary["collisions_by_cause"], "time": time.strftime("%H:%M:%S")}
-    with open(run / SCORES, "a") as fh:
+    with open(run / SNAPSHOT_SCORES, "a") as fh:
         fh.write(json.dumps(row) + "\n")
     return row
 

@@ -13,14 +13,14 @@ L0 = (350.0, 300.0)
 EPS = 1e-6
 
 
-def scene(leader=None, followers=None, mask=None, goal=None, obstacles=None):
+def scene(leader=None, followers=None, mask=None, goal=None, obstacles=None, speed_match="sum"):
     lead = np.array(leader if leader is not None else [L0[0], L0[1], 15.0, 0.0])
     fol = np.array(followers if followers is not None else [[L0[0] - 10.0, L0[1], 15.0, 0.0]])
     fm = np.array(mask if mask is not None else [True] * len(fol))
     g = np.array(goal if goal is not None else [L0[0] + 200.0, L0[1]])
     obs = np.array(obstacles if obstacles is not None else np.zeros((0, 2))).reshape(-1, 2)
     ev = step_events(lead, fol, fm, g, obs, np.ones(len(obs), bool))
-    return leader_reward(lead, fol, fm, ev), follower_reward(lead, fol, fm, ev)
+    return leader_reward(lead, fol, fm, ev, speed_match), follower_reward(lead, fol, fm, ev)
 
 
 # base: r_g = -0.2, r_o = r_e = r_f1 = 0, r_s1 = +1; follower r_f2 = +100, r_s2 = +100
@@ -106,21 +106,12 @@ def test_follower_collision_and_breach_penalties_go_to_that_follower_only():
 
 def test_leader_speed_match_mean_option_averages_over_active_followers():
     """world option leader_speed_match = "mean": r_s1 = matched / active followers (the paper sums)."""
-    lead = np.array([L0[0], L0[1], 15.0, 0.0])
-    fol = np.array([[L0[0] - 10.0, L0[1] + dy, v, 0.0] for dy, v in ((0.0, 15.0), (15.0, 15.5), (-15.0, 18.0), (30.0, 15.0))])
-    fm = np.array([True, True, True, False])  # 2 of the 3 active ones matched; the masked one never counts
-    ev = step_events(lead, fol, fm, np.array([L0[0] + 200.0, L0[1]]), np.zeros((0, 2)), np.ones(0, bool))
-    r_sum = leader_reward(lead, fol, fm, ev)
-    r_mean = leader_reward(lead, fol, fm, ev, speed_match="mean")
+    fol = [[L0[0] - 10.0, L0[1] + dy, v, 0.0] for dy, v in ((0.0, 15.0), (15.0, 15.5), (-15.0, 18.0), (30.0, 15.0))]
+    fm = [True, True, True, False]  # 2 of the 3 active ones matched; the masked one never counts
+    r_sum, _ = scene(followers=fol, mask=fm)
+    r_mean, _ = scene(followers=fol, mask=fm, speed_match="mean")
     assert r_sum - r_mean == pytest.approx(2.0 - 2.0 / 3.0)
-    assert leader_reward(*_one_follower_scene(), speed_match="mean") == pytest.approx(BASE_L)  # one follower: same
-
-
-def _one_follower_scene():
-    lead = np.array([L0[0], L0[1], 15.0, 0.0])
-    fol = np.array([[L0[0] - 10.0, L0[1], 15.0, 0.0]])
-    fm = np.array([True])
-    return lead, fol, fm, step_events(lead, fol, fm, np.array([L0[0] + 200.0, L0[1]]), np.zeros((0, 2)), np.ones(0, bool))
+    assert scene(speed_match="mean")[0] == pytest.approx(BASE_L)  # one follower: same
 
 
 def test_env_and_score_trajectory_apply_the_world_option():
