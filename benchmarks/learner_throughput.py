@@ -219,7 +219,26 @@ def _mha_from(mha: nn.MultiheadAttention, wq, bq, wkv, bkv, wo, bo) -> None:
 
 
 def check_same_computation(ours: ACMASAC, plain: PlainEagerSAC, b: dict) -> float:
-    """Largest difference between the two implementations' eval-mode outputs on one batch."""
+    """Largest difference between the two implementations' eval-mode outputs on one batch.
+
+    The plain baseline has no pair-geometry term (the `rel` projections that add each pair's
+    relative position to its key and value), so those are zeroed in ours for the comparison and
+    restored afterwards; everything else must agree."""
+    rel = {n: p.detach().clone() for n, p in ours.named_parameters() if ".rel." in n}
+    with torch.no_grad():
+        for n, p in ours.named_parameters():
+            if n in rel:
+                p.zero_()
+    try:
+        return _max_difference(ours, plain, b)
+    finally:
+        with torch.no_grad():
+            for n, p in ours.named_parameters():
+                if n in rel:
+                    p.copy_(rel[n])
+
+
+def _max_difference(ours: ACMASAC, plain: PlainEagerSAC, b: dict) -> float:
     plain.load_from(ours)
     mods = [ours, plain.leader, plain.follower, plain.q1, plain.q2]
     for m in mods:

@@ -51,3 +51,27 @@ def leader_feature_dim(profile: str) -> int:
 
 def follower_feature_dim(profile: str) -> int:
     return 8 + (3 if obs_dim(profile) > 7 else 0)
+
+
+# Pairwise geometry for attention (a decision beyond the paper): what vehicle j looks like from
+# vehicle i, in i's heading frame. The paper's entity tokens carry only absolute positions, from
+# which a teammate 5 m away is a difference of 0.01 in normalised x; steering clear of it needs
+# the offset itself. RELATIVE_RANGE sets where a neighbour starts to count as close.
+RELATIVE_RANGE = 30.0  # m
+RELATIVE_DIM = 7
+
+
+def relative_features(z_query: torch.Tensor, z_keys: torch.Tensor) -> torch.Tensor:
+    """(..., Nq, D) and (..., Nk, D) raw z vectors (either role: [x, y, v, psi] lead both) ->
+    (..., Nq, Nk, 7): key offset (fwd, left) squashed, closeness max(0, 1 - d / RELATIVE_RANGE),
+    closeness times the unit offset (the repulsion direction), relative velocity (fwd, left)."""
+    q, k = z_query.unsqueeze(-2), z_keys.unsqueeze(-3)
+    psi = q[..., 3]
+    fwd, left = _heading_frame(k[..., 0] - q[..., 0], k[..., 1] - q[..., 1], psi)
+    d = torch.sqrt(fwd * fwd + left * left + 1e-6)
+    close = torch.relu(1.0 - d / RELATIVE_RANGE)
+    vx = k[..., 2] * torch.cos(k[..., 3]) - q[..., 2] * torch.cos(psi)
+    vy = k[..., 2] * torch.sin(k[..., 3]) - q[..., 2] * torch.sin(psi)
+    vf, vl = _heading_frame(vx, vy, psi)
+    parts = [torch.tanh(fwd / 20.0), torch.tanh(left / 20.0), close, close * fwd / d, close * left / d, vf / 20.0, vl / 20.0]
+    return torch.stack(parts, dim=-1)

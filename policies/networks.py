@@ -6,7 +6,11 @@ context attention over the leader and the other followers (plus self). Critic: t
 networks evaluated as one batched computation (weights stacked on a leading axis of 2), each with
 a leader branch and a follower branch over (observation, action) pairs. Keys and values are
 projected once per entity; every query keeps at least its own token valid, so an all-masked
-teammate set still gives finite outputs. Sizes follow the paper's appendix table."""
+teammate set still gives finite outputs. Sizes follow the paper's appendix table.
+
+Beyond the paper: every attention block also sees the pairwise geometry of each (query, key) pair
+(policies.features.relative_features), projected linearly and added to that key and value. A
+vehicle can only keep its distance from a teammate whose offset it can read."""
 
 from __future__ import annotations
 
@@ -15,7 +19,9 @@ import math
 import torch
 from torch import nn
 
-from policies.features import follower_feature_dim, follower_features, leader_feature_dim, leader_features
+from policies.features import (
+    RELATIVE_DIM, follower_feature_dim, follower_features, leader_feature_dim, leader_features, relative_features,
+)
 
 EMBED = 128
 HIDDEN = 256
@@ -29,7 +35,10 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.Tenso
            training: bool) -> torch.Tensor:
     """Multi-head scaled dot-product attention with a key padding mask shared by all heads.
 
-    q (..., Nq, E), k and v (..., Nk, E), valid (..., Nq, Nk) bool -> (..., Nq, E)."""
+    q (..., Nq, E), k and v (..., Nk, E) or, keys differing per query, (..., Nq, Nk, E);
+    valid (..., Nq, Nk) bool -> (..., Nq, E)."""
+    if k.dim() == q.dim() + 1:
+        return _attend_per_query(q, k, v, valid, heads, dropout, training)
     *lead, nq, e = q.shape
     nk = k.shape[-2]
     d = e // heads
@@ -45,6 +54,23 @@ def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.Tenso
     return out.transpose(-2, -3).reshape(*lead, nq, e)
 
 
+def _attend_per_query(q, k, v, valid, heads: int, dropout: float, training: bool) -> torch.Tensor:
+    """`attend` when every query has its own keys and values (..., Nq, Nk, E): elementwise
+    products and sums (the sets are a handful of entities, and it exports to ONNX plainly)."""
+    *lead, nq, nk, e = k.shape
+    d = e // heads
+    qh = q.reshape(*lead, nq, 1, heads, d)
+    kh = k.reshape(*lead, nq, nk, heads, d)
+    vh = v.reshape(*lead, nq, nk, heads, d)
+    scores = (qh * kh).sum(-1) / math.sqrt(d)  # (..., Nq, Nk, H)
+    scores = scores.masked_fill(~valid.unsqueeze(-1), MASK_FILL)
+    w = torch.softmax(scores, dim=-2)
+    if training and dropout > 0:
+        w = nn.functional.dropout(w, dropout, training=True)
+    out = (w.unsqueeze(-1) * vh).sum(-3)  # (..., Nq, H, d)
+    return out.reshape(*lead, nq, e)
+
+
 def encoder(n_in: int) -> nn.Sequential:
     """Input -> Linear(256) -> ReLU -> Linear(128), the paper's entity encoder."""
     return nn.Sequential(nn.Linear(n_in, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, EMBED))
@@ -57,10 +83,13 @@ class AttentionBlock(nn.Module):
         super().__init__()
         self.q = nn.Linear(EMBED, EMBED)
         self.kv = nn.Linear(EMBED, 2 * EMBED)  # keys and values in one matmul, once per entity
+        self.rel = nn.Linear(RELATIVE_DIM, 2 * EMBED)  # pair geometry -> key and value offsets
         self.o = nn.Linear(EMBED, EMBED)
 
-    def forward(self, query: torch.Tensor, entities: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        k, v = self.kv(entities).chunk(2, dim=-1)
+    def forward(self, query: torch.Tensor, entities: torch.Tensor, valid: torch.Tensor, rel: torch.Tensor) -> torch.Tensor:
+        """query (..., Nq, E), entities (..., Nk, E), valid (..., Nq, Nk), rel (..., Nq, Nk, RELATIVE_DIM)."""
+        kv = self.kv(entities).unsqueeze(-3) + self.rel(rel)  # (..., Nq, Nk, 2E)
+        k, v = kv.chunk(2, dim=-1)
         ctx = attend(self.q(query), k, v, valid, HEADS, DROPOUT, self.training)
         return query + self.o(ctx)
 
@@ -91,7 +120,8 @@ class LeaderActor(nn.Module):
         e_f = self.enc_follower(follower_features(z_followers))
         entities = torch.cat([e_l.unsqueeze(1), e_f], dim=1)  # self token first
         valid = torch.cat([torch.ones_like(follower_mask[:, :1]), follower_mask], dim=1).unsqueeze(1)
-        ctx = self.attn(e_l.unsqueeze(1), entities, valid)[:, 0]
+        rel = relative_features(z_leader.unsqueeze(1), torch.cat([z_leader.unsqueeze(1), z_followers], dim=1))
+        ctx = self.attn(e_l.unsqueeze(1), entities, valid, rel)[:, 0]
         return _split(self.head(ctx))
 
 
@@ -123,9 +153,9 @@ class FollowerActor(nn.Module):
         self_token = torch.cat([torch.zeros(n_f, 1, dtype=torch.bool, device=f.device),
                                 torch.eye(n_f, dtype=torch.bool, device=f.device)], dim=1)
         valid = key_ok | self_token
-        ctx = self.attn(e_self, entities, valid)
+        rel = relative_features(z_followers, torch.cat([z_leader.unsqueeze(1), z_followers], dim=1))
+        ctx = self.attn(e_self, entities, valid, rel)
         return _split(self.head(ctx))
-
 
     def forward_single(self, z_self: torch.Tensor, z_leader: torch.Tensor, z_others: torch.Tensor, others_mask: torch.Tensor,
                        leader_valid: torch.Tensor):
@@ -141,7 +171,8 @@ class FollowerActor(nn.Module):
         entities = torch.cat([e_lead.unsqueeze(1), e_me.unsqueeze(1), e_oth], dim=1)
         valid = torch.cat([leader_valid.reshape(-1, 1).bool(), torch.ones_like(leader_valid.reshape(-1, 1)).bool(),
                            others_mask.bool()], dim=1).unsqueeze(1)
-        ctx = self.attn(e_self.unsqueeze(1), entities, valid)[:, 0]
+        rel = relative_features(z_self.unsqueeze(1), torch.cat([z_leader.unsqueeze(1), z_self.unsqueeze(1), z_others], dim=1))
+        ctx = self.attn(e_self.unsqueeze(1), entities, valid, rel)[:, 0]
         return _split(self.head(ctx))
 
 
@@ -201,10 +232,14 @@ class TwinAttention(nn.Module):
         super().__init__()
         self.q = TwinLinear(EMBED, EMBED)
         self.kv = TwinLinear(EMBED, 2 * EMBED)
+        self.rel = TwinLinear(RELATIVE_DIM, 2 * EMBED)
         self.o = TwinLinear(EMBED, EMBED)
 
-    def forward(self, query: torch.Tensor, entities: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        k, v = self.kv(entities).chunk(2, dim=-1)
+    def forward(self, query: torch.Tensor, entities: torch.Tensor, valid: torch.Tensor, rel: torch.Tensor) -> torch.Tensor:
+        """As AttentionBlock, both twins at once: query (2, ..., Nq, E), entities (2, ..., Nk, E),
+        valid (2, ..., Nq, Nk), rel (..., Nq, Nk, RELATIVE_DIM) shared by the twins."""
+        kv = self.kv(entities).unsqueeze(-3) + self.rel(rel.expand(2, *rel.shape))
+        k, v = kv.chunk(2, dim=-1)
         ctx = attend(self.q(query), k, v, valid, HEADS, DROPOUT, self.training)
         return query + self.o(ctx)
 
@@ -227,18 +262,25 @@ class TwinCritic(nn.Module):
         e_f = self.enc_follower(torch.cat([ff, a_followers], -1).expand(2, b, n_f, -1))  # (2, B, F, E)
         return e_l, e_f
 
-    def _branches(self, e_l_query, e_f_keys, e_l_key, e_f_query, follower_mask, a_leader, a_followers):
+    @staticmethod
+    def _geometry(z_leader, z_followers):
+        """Pair geometry of the leader branch (B, 1, 1 + F, R) and the follower branch (B, F, 1 + F, R)."""
+        everyone = torch.cat([z_leader.unsqueeze(1), z_followers], dim=1)
+        return relative_features(z_leader.unsqueeze(1), everyone), relative_features(z_followers, everyone)
+
+    def _branches(self, e_l_query, e_f_keys, e_l_key, e_f_query, follower_mask, a_leader, a_followers, rel):
         """Leader branch: query e_l_query over [itself, e_f_keys]. Follower branch: queries
         e_f_query over [e_l_key, e_f_query]. Heads see each query's own action."""
+        rel_l, rel_f = rel
         b, n_f = follower_mask.shape
         ent_ok = torch.cat([torch.ones_like(follower_mask[:, :1]), follower_mask], dim=1)  # (B, 1 + F)
         ents_l = torch.cat([e_l_query.unsqueeze(2), e_f_keys], dim=2)
-        ctx_l = self.attn_leader(e_l_query.unsqueeze(2), ents_l, ent_ok.unsqueeze(1).expand(2, b, 1, n_f + 1))[:, :, 0]
+        ctx_l = self.attn_leader(e_l_query.unsqueeze(2), ents_l, ent_ok.unsqueeze(1).expand(2, b, 1, n_f + 1), rel_l)[:, :, 0]
         self_token = torch.cat([torch.zeros(n_f, 1, dtype=torch.bool, device=ent_ok.device),
                                 torch.eye(n_f, dtype=torch.bool, device=ent_ok.device)], dim=1)
         valid_f = (ent_ok.unsqueeze(1) | self_token).expand(2, b, n_f, n_f + 1)
         ents_f = torch.cat([e_l_key.unsqueeze(2), e_f_query], dim=2)
-        ctx_f = self.attn_follower(e_f_query, ents_f, valid_f)
+        ctx_f = self.attn_follower(e_f_query, ents_f, valid_f, rel_f)
         q_l = self.head_leader(torch.cat([ctx_l, a_leader.expand(2, b, 2)], -1))[..., 0]
         q_f = self.head_follower(torch.cat([ctx_f, a_followers.expand(2, b, n_f, 2)], -1))[..., 0]
         return q_l, q_f
@@ -246,7 +288,7 @@ class TwinCritic(nn.Module):
     def forward(self, z_leader, z_followers, follower_mask, a_leader, a_followers):
         """(B, D), (B, F, D), (B, F) bool, (B, 2), (B, F, 2) -> Q_L (2, B), Q_F (2, B, F)."""
         e_l, e_f = self._encode(leader_features(z_leader), follower_features(z_followers), a_leader, a_followers)
-        return self._branches(e_l, e_f, e_l, e_f, follower_mask, a_leader, a_followers)
+        return self._branches(e_l, e_f, e_l, e_f, follower_mask, a_leader, a_followers, self._geometry(z_leader, z_followers))
 
     def policy_values(self, z_leader, z_followers, follower_mask, a_leader_new, a_followers_new, a_leader_old, a_followers_old):
         """What each role's actor maximises, in one pass: Q_L(s, a_L new, a_F replayed) and
@@ -254,4 +296,5 @@ class TwinCritic(nn.Module):
         fl, ff = leader_features(z_leader), follower_features(z_followers)
         e_l_new, e_f_new = self._encode(fl, ff, a_leader_new, a_followers_new)
         e_l_old, e_f_old = self._encode(fl, ff, a_leader_old, a_followers_old)
-        return self._branches(e_l_new, e_f_old, e_l_old, e_f_new, follower_mask, a_leader_new, a_followers_new)
+        return self._branches(e_l_new, e_f_old, e_l_old, e_f_new, follower_mask, a_leader_new, a_followers_new,
+                              self._geometry(z_leader, z_followers))

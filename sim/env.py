@@ -16,7 +16,7 @@ import numpy as np
 
 from sim import rng
 from sim.contract import (
-    FOLLOWER, LEADER, follower_observation, leader_observation, min_last_axis, nearest_obstacle_distance, obstacle_geometry, scale_action,
+    FOLLOWER, LEADER, follower_observation, leader_observation, nearest_obstacle_distance, obstacle_geometry, scale_action,
     sensor_reading, step_dynamics,
 )
 from sim.events import TRUNCATED, step_events
@@ -64,11 +64,8 @@ class BatchedSwarmEnv:
         self.episode_index = np.zeros(E, np.uint64)
         self.episode_seed = np.zeros(E, np.uint64)
         self._acc: dict[str, np.ndarray] = {}
-        self._pairs = np.triu_indices(1 + F, k=1)  # vehicle pairs for the minimum separation
-        self._vehicle_mask = np.ones((E, 1 + F), bool)
         # Each slot's next episode, drawn ahead (see _start); valid where _next_ok.
         # Masks change only when episodes start; cache what the step would otherwise rebuild.
-        self._pair_ok = np.zeros((E, len(self._pairs[0])), bool)
         self._all_followers = self._all_obstacles = False
         self._next_ok = np.zeros(E, bool)
         self._next_index = np.zeros(E, np.uint64)
@@ -151,11 +148,8 @@ class BatchedSwarmEnv:
         self.goal[idx], self.obstacles[idx] = ep["goal"], ep["obstacles"]
         self.obstacle_vel[idx], self.obstacle_mask[idx] = ep["obstacle_vel"], ep["obstacle_mask"]
         self.episode_seed[idx] = ep["episode_seed"]
-        self._vehicle_mask[idx, 1:] = ep["follower_mask"]
         self._first_obs_leader[idx] = ep["first_obs_leader"]
         self._first_obs_followers[idx] = ep["first_obs_followers"]
-        i, j = self._pairs
-        self._pair_ok[idx] = self._vehicle_mask[idx][:, i] & self._vehicle_mask[idx][:, j]
         self._all_followers = bool(self.follower_mask.all())
         self._all_obstacles = bool(self.obstacle_mask.all())
 
@@ -214,7 +208,10 @@ class BatchedSwarmEnv:
         self.t += 1
 
         geometry = self._geometry()
-        ev = step_events(self.leader, self.followers, self.follower_mask, self.goal, self.obstacles, self.obstacle_mask, geometry[0])
+        w = self.world
+        ev = step_events(self.leader, self.followers, self.follower_mask, self.goal, self.obstacles, self.obstacle_mask, geometry[0],
+                         prev_leader=both[:, 0], prev_followers=both[:, 1:], vehicle_collision_radius=w.vehicle_collision_radius,
+                         separation_radius=w.separation_radius)
         r_l = leader_reward(self.leader, self.followers, self.follower_mask, ev, self.world.leader_speed_match)
         r_f = follower_reward(self.leader, self.followers, self.follower_mask, ev)
         terminated = ev.terminated
@@ -227,12 +224,7 @@ class BatchedSwarmEnv:
         all_in = ev.in_formation.all(axis=-1)
         acc["formation_steps"] += all_in
         acc["follower_formation_steps"] += ev.in_formation & self.follower_mask
-        i, j = self._pairs
-        px, py = new[..., 0], new[..., 1]
-        d = np.hypot(px[:, i] - px[:, j], py[:, i] - py[:, j])
-        if not self._all_followers:
-            d = np.where(self._pair_ok, d, np.inf)
-        acc["min_separation"] = np.minimum(acc["min_separation"], min_last_axis(d))
+        acc["min_separation"] = np.minimum(acc["min_separation"], ev.min_pair_distance)
 
         final_l, final_f, _ = self._observe(geometry)
         done = terminated | truncated
@@ -274,7 +266,7 @@ class BatchedSwarmEnv:
 
     # -- persistence (training resumes mid-episode exactly) -------------------------------------
     _STATE_KEYS = ("leader", "followers", "follower_mask", "goal", "obstacles", "obstacle_vel", "obstacle_mask",
-                   "t", "slot_seed", "episode_index", "episode_seed", "_vehicle_mask")
+                   "t", "slot_seed", "episode_index", "episode_seed")
 
     def state_dict(self) -> dict[str, Any]:
         """Every array that defines where the batch stands, copied."""
@@ -288,8 +280,6 @@ class BatchedSwarmEnv:
         self._acc = {k: v.copy() for k, v in state["_acc"].items()}
         # derived caches: recomputed, and episodes drawn ahead are dropped (they are redrawn
         # identically from (slot seed, episode index) when needed)
-        i, j = self._pairs
-        self._pair_ok = self._vehicle_mask[:, i] & self._vehicle_mask[:, j]
         self._all_followers = bool(self.follower_mask.all())
         self._all_obstacles = bool(self.obstacle_mask.all())
         self._next_ok[:] = False

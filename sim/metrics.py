@@ -14,6 +14,7 @@ import numpy as np
 
 from sim.events import OUTCOME_NAMES, RUNNING, SUCCESS, TRUNCATED, step_events
 from sim.rewards import follower_reward, leader_reward
+from sim.worlds import WorldConfig
 
 Z_95 = 1.959963984540054  # two-sided 95% normal quantile
 
@@ -26,7 +27,7 @@ class EpisodeRecord:
     length: int  # steps taken
     fkr: float  # fraction of steps with every follower within FORMATION_RADIUS of the leader
     fkr_per_follower: float  # fraction of follower-steps in formation
-    min_separation: float  # m, smallest distance between any two vehicles over the episode's steps
+    min_separation: float  # m, smallest horizontal distance between any two vehicles during the episode (closest approach)
     path_length: float  # m, distance the leader flew
     return_leader: float = float("nan")
     return_followers: float = float("nan")  # mean over active followers
@@ -110,7 +111,7 @@ def score_trajectory(
     outcome: int | str | None = None,
     obstacle_mask: np.ndarray | None = None,
     seed: int = -1,
-    leader_speed_match: str = "sum",
+    world: WorldConfig | None = None,
 ) -> EpisodeRecord:
     """Score one episode from its ground truth exactly as BatchedSwarmEnv accounts for it.
 
@@ -119,7 +120,9 @@ def score_trajectory(
     (F,) and obstacle_mask (O,, default all) mark the active ones; goal (2,) or (T + 1, 2). FKR,
     separation and returns use the post-step rows 1..T, as the env does; path length sums the
     leader's displacement over every step. `outcome` (code or name) is what the log says; None
-    derives it from the last state's events (RUNNING there means the log stopped: TRUNCATED)."""
+    derives it from the last state's events (RUNNING there means the log stopped: TRUNCATED).
+    `world` supplies the scoring options (leader speed match, vehicle collision and separation
+    radii); None means the default world's. Pass the world the episode flew in."""
     leader = np.asarray(leader, dtype=np.float64)
     followers = np.asarray(followers, dtype=np.float64)
     obstacles = np.asarray(obstacles, dtype=np.float64)
@@ -138,8 +141,11 @@ def score_trajectory(
 
     post = slice(1, None)  # the env evaluates events on the state after each step
     fm_t = np.broadcast_to(fm, (T, fm.size))
-    ev = step_events(leader[post], followers[post], fm_t, goal[post], obstacles[post], np.broadcast_to(om, (T, om.size)))
-    r_l = leader_reward(leader[post], followers[post], fm_t, ev, leader_speed_match)
+    w = world if world is not None else WorldConfig()
+    ev = step_events(leader[post], followers[post], fm_t, goal[post], obstacles[post], np.broadcast_to(om, (T, om.size)),
+                     prev_leader=leader[:-1], prev_followers=followers[:-1],
+                     vehicle_collision_radius=w.vehicle_collision_radius, separation_radius=w.separation_radius)
+    r_l = leader_reward(leader[post], followers[post], fm_t, ev, w.leader_speed_match)
     r_f = follower_reward(leader[post], followers[post], fm_t, ev)
     n_f = max(int(fm.sum()), 1)
     # cumsum adds in step order, like the env's running accumulators (np.sum would pair them up)
@@ -147,13 +153,7 @@ def score_trajectory(
     follower_steps = np.cumsum((ev.in_formation & fm).astype(np.float64), axis=0)[-1]
     path = np.cumsum(np.hypot(leader[1:, 0] - leader[:-1, 0], leader[1:, 1] - leader[:-1, 1]))[-1]
 
-    both = np.concatenate([leader[post, None], followers[post]], axis=1)
-    alive = np.concatenate([[True], fm])
-    i, j = np.triu_indices(both.shape[1], k=1)
-    keep = alive[i] & alive[j]
-    i, j = i[keep], j[keep]
-    sep = np.hypot(both[:, i, 0] - both[:, j, 0], both[:, i, 1] - both[:, j, 1])
-    min_sep = float(sep.min()) if sep.size else math.inf
+    min_sep = float(np.minimum.accumulate(ev.min_pair_distance)[-1])
 
     if outcome is None:
         outcome = int(ev.outcome[-1])
@@ -229,7 +229,6 @@ def summarize(records: Iterable[EpisodeRecord], n_boot: int = 2000, seed: int = 
     smt_stat = lambda s, L: s.mean(axis=-1) * L.mean(axis=-1)
     succ_len = length[success > 0]
     seps = np.array([r.min_separation for r in recs])
-    finite = seps[np.isfinite(seps)]
     counts = {name: 0 for name in OUTCOME_NAMES if name != "running"}
     for r in recs:
         counts[r.outcome_name] = counts.get(r.outcome_name, 0) + 1
@@ -243,11 +242,20 @@ def summarize(records: Iterable[EpisodeRecord], n_boot: int = 2000, seed: int = 
         "mean_success_length": float(succ_len.mean()) if succ_len.size else None,
         "mean_success_length_ci": boot(succ_len) if succ_len.size else None,
         "collisions_by_cause": counts,
-        "min_separation": {"mean": float(finite.mean()) if finite.size else None,
-                           "min": float(finite.min()) if finite.size else None},
+        "min_separation": separation_summary(seps),
         "path_length": {"mean": float(np.mean([r.path_length for r in recs]))},
         "return_leader": {"mean": _finite_mean([r.return_leader for r in recs])},
     }
+
+
+def separation_summary(per_episode_minima: Iterable[float]) -> dict[str, float | None]:
+    """mean, median, p5 and min of per-episode minimum separations (m); None without a finite one."""
+    v = np.asarray(list(per_episode_minima), dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return {"mean": None, "median": None, "p5": None, "min": None, "below_5m": 0}
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "p5": float(np.percentile(v, 5)),
+            "min": float(v.min()), "below_5m": int((v < 5.0).sum())}
 
 
 def _finite_mean(values: list[float]) -> float | None:

@@ -15,6 +15,7 @@ import numpy as np
 from sim.env import BatchedSwarmEnv, StepResult
 from sim.events import OUTCOME_NAMES, RUNNING
 from sim.metrics import EpisodeRecord, score_trajectory
+from sim.worlds import WorldConfig
 
 
 @dataclass
@@ -31,6 +32,7 @@ class EpisodeTrajectory:
     seed: int = -1  # episode seed
     slot: int = -1
     world: str = ""
+    world_config: WorldConfig | None = None  # the scoring options; None: the default world's
     episode_stats: dict[str, float] = field(default_factory=dict)  # the env's own info["episode"] entry
 
     @property
@@ -45,7 +47,7 @@ class EpisodeTrajectory:
         """This episode's metrics, computed from the trajectory (sim.metrics.score_trajectory)."""
         rec = score_trajectory(self.leader, self.followers, self.follower_mask, self.goal, self.obstacles,
                                outcome=self.outcome if self.outcome != RUNNING else None,
-                               obstacle_mask=self.obstacle_mask, seed=self.seed)
+                               obstacle_mask=self.obstacle_mask, seed=self.seed, world=self.world_config)
         return EpisodeRecord(**(rec.__dict__ | {"slot": self.slot}))
 
     def to_json(self, path: str | Path) -> None:
@@ -116,7 +118,7 @@ class TrajectoryRecorder:
         ep = EpisodeTrajectory(
             leader=np.stack(tr["leader"]), followers=np.stack(tr["followers"]), follower_mask=tr["follower_mask"],
             goal=tr["goal"], obstacles=np.stack(tr["obstacles"]), obstacle_mask=tr["obstacle_mask"],
-            outcome=outcome, seed=tr["seed"], slot=s, world=self.env.world.name, episode_stats=stats)
+            outcome=outcome, seed=tr["seed"], slot=s, world=self.env.world.name, world_config=self.env.world, episode_stats=stats)
         if not self.full:
             self.episodes.append(ep)
         return ep

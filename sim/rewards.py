@@ -1,4 +1,4 @@
-"""Per-step rewards of the Leader and the Followers, exactly SPEC.md "Rewards" (paper eqs. 2-9).
+"""Per-step rewards of the Leader and the Followers: the paper's eqs. 2-9, plus the separation terms.
 
 Raw values: a learner that wants them scaled does it itself and records the scale."""
 
@@ -23,6 +23,15 @@ FOLLOWER_CLOSE = 100.0
 FOLLOWER_NEAR = 10.0
 FOLLOWER_DISTANCE_COEF = -0.01
 FOLLOWER_SPEED_MATCH = 100.0
+# (decision, beyond the paper) crowding: each vehicle pays, per step and per teammate closer than
+# the world's separation_radius R, coef * (1 - d / R). Linear, so the push starts at R and is
+# already a fifth of its full size at 0.8 R (a quadratic barely acts before the vehicles are
+# close). The follower's full-contact cost equals its +100 formation band, so hugging a
+# teammate never pays; the leader's equals its obstacle-warning penalty of 2, scaled up to 5
+# because its reward scale keeps small terms small. A vehicle collision costs -500 like an
+# obstacle collision, to every vehicle involved.
+FOLLOWER_SEPARATION_COEF = -100.0
+LEADER_SEPARATION_COEF = -5.0
 
 
 def leader_reward(leader: np.ndarray, followers: np.ndarray, follower_mask: np.ndarray, ev: StepEvents,
@@ -43,17 +52,20 @@ def leader_reward(leader: np.ndarray, followers: np.ndarray, follower_mask: np.n
     r_s1 = LEADER_SPEED_MATCH * matched.sum(axis=-1)
     if speed_match == "mean":
         r_s1 = r_s1 / np.maximum(fm.sum(axis=-1), 1)
-    r_breach = np.where(ev.leader_out, COLLISION_PENALTY, 0.0)
-    return r_g + r_o + r_e + r_f1 + r_s1 + r_breach
+    r_breach = np.where(ev.leader_out | ev.vehicle_collision[..., 0], COLLISION_PENALTY, 0.0)
+    r_sep = LEADER_SEPARATION_COEF * ev.crowding[..., 0]
+    return r_g + r_o + r_e + r_f1 + r_s1 + r_breach + r_sep
 
 
 def follower_reward(leader: np.ndarray, followers: np.ndarray, follower_mask: np.ndarray, ev: StepEvents) -> np.ndarray:
-    """R_Fj = r_f2 + r_s2, plus -500 on the step follower j collides or leaves the airspace; 0 when masked."""
+    """R_Fj = r_f2 + r_s2, plus -500 on the step follower j collides (with an obstacle or a vehicle)
+    or leaves the airspace, plus its crowding term; 0 when masked."""
     fm = np.asarray(follower_mask, dtype=bool)
     d = ev.d_leader
     r_f2 = np.where((d > 0) & (d < FORMATION_CLOSE_RADIUS), FOLLOWER_CLOSE,
                     np.where((d >= FORMATION_CLOSE_RADIUS) & (d < FORMATION_RADIUS), FOLLOWER_NEAR, FOLLOWER_DISTANCE_COEF * d))
     matched = np.abs(leader[..., None, 2] - followers[..., 2]) < SPEED_MATCH_TOL
     r_s2 = np.where((d < FORMATION_RADIUS) & matched, FOLLOWER_SPEED_MATCH, 0.0)
-    r_fail = np.where(ev.follower_collision | ev.follower_out, COLLISION_PENALTY, 0.0)
-    return np.where(fm, r_f2 + r_s2 + r_fail, 0.0)
+    r_fail = np.where(ev.follower_collision | ev.follower_out | ev.vehicle_collision[..., 1:], COLLISION_PENALTY, 0.0)
+    r_sep = FOLLOWER_SEPARATION_COEF * ev.crowding[..., 1:]
+    return np.where(fm, r_f2 + r_s2 + r_fail + r_sep, 0.0)

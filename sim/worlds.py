@@ -61,6 +61,12 @@ class WorldConfig:
     # paper) or their "mean". The sum grows with the follower count until, at 4-5 followers, staying
     # alive and matched outweighs reaching the goal (see the issue-3 notes); the mean keeps it at 1.
     leader_speed_match: str = "sum"
+    # (decision, beyond the paper) vehicle-to-vehicle separation, see sim.events: a pair closer than
+    # vehicle_collision_radius at any moment of a step ends the episode (vehicle_collision); pairs
+    # closer than separation_radius pay the crowding term of sim.rewards. 0 turns each off (the
+    # paper's world).
+    vehicle_collision_radius: float = 3.0
+    separation_radius: float = 10.0
     source: str = field(default="<defaults>", compare=False)
 
     @property
@@ -83,7 +89,8 @@ _CHOICES = {"observation_profile": PROFILES, "obstacle_motion": ("dynamic", "sta
             "leader_speed_match": ("sum", "mean")}
 _INT_BOUNDS = {"followers": (1, MAX_FOLLOWERS), "obstacles": (0, 64), "max_followers": (1, 64), "max_obstacles": (0, 64), "episode_steps": (1, 1_000_000)}
 _FLOAT_BOUNDS = {"noise_std": (0.0, 100.0), "obstacle_goal_clearance": (0.0, 1000.0), "obstacle_vehicle_clearance": (0.0, 1000.0),
-                 "follower_edge_clearance": (0.0, 300.0), "follower_separation": (0.0, 100.0)}
+                 "follower_edge_clearance": (0.0, 300.0), "follower_separation": (0.0, 100.0),
+                 "vehicle_collision_radius": (0.0, 100.0), "separation_radius": (0.0, 200.0)}
 _AREA = {"x": (0.0, AIRSPACE_X), "y": (0.0, AIRSPACE_Y)}
 
 
@@ -136,6 +143,9 @@ def build_world(data: dict[str, Any], source: str = "<dict>", partial_keys: set[
     cfg = WorldConfig(**values, source=source)
     if cfg.followers > cfg.max_followers:
         raise _fail(source, "max_followers", f"at least followers = {cfg.followers}", cfg.max_followers)
+    if cfg.separation_radius and cfg.separation_radius < cfg.vehicle_collision_radius:
+        raise _fail(source, "separation_radius", f"0 or at least vehicle_collision_radius = {cfg.vehicle_collision_radius}",
+                    cfg.separation_radius)
     if cfg.obstacles > cfg.max_obstacles:
         raise _fail(source, "max_obstacles", f"at least obstacles = {cfg.obstacles}", cfg.max_obstacles)
     return cfg

@@ -213,7 +213,7 @@ class SitlRun:
             truth.poll()
             if not truth.steps:
                 raise EpisodeError("the episode never started (no step in the truth log)")
-            record = truth.score(seed=seed)
+            record = truth.score(seed=seed, world=self.world)
             if o.plots:
                 self._plot(truth, record, ep_dir)
             return EpisodeResult(index, seed, record, time.monotonic() - t0, agents_held=held,

@@ -15,6 +15,7 @@ import numpy as np
 
 from sim.events import OUTCOME_NAMES, RUNNING
 from sim.metrics import EpisodeRecord, score_trajectory
+from sim.worlds import WorldConfig
 
 
 @dataclass
@@ -77,12 +78,13 @@ class TruthLog:
         return {"leader": veh[:, 0], "followers": veh[:, 1:], "follower_mask": np.ones(veh.shape[1] - 1, bool),
                 "goal": np.asarray(steps[0]["goal"], dtype=np.float64), "obstacles": obstacles}
 
-    def score(self, seed: int = -1) -> EpisodeRecord:
-        """The episode's record, scored exactly as the simulator accounts for it (sim.metrics.score_trajectory)."""
+    def score(self, seed: int = -1, world: WorldConfig | None = None) -> EpisodeRecord:
+        """The episode's record, scored exactly as the simulator accounts for it (sim.metrics.score_trajectory)
+        under the world it flew in."""
         a = self.arrays()
         outcome = OUTCOME_NAMES[self.outcome] if self.finished else None  # None: derive (TRUNCATED if still running)
         return score_trajectory(a["leader"], a["followers"], a["follower_mask"], a["goal"], a["obstacles"],
-                                outcome=outcome, seed=seed)
+                                outcome=outcome, seed=seed, world=world)
 
     def trajectory(self, record: EpisodeRecord, world: str):
         """An EpisodeTrajectory for sim.plotting.plot_episode."""

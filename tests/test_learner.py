@@ -339,3 +339,27 @@ def test_critic_warmup_update_leaves_actors_and_alphas_alone():
     after = m.state_dict()
     changed = {k.split(".")[0] for k in after if not torch.equal(after[k], before[k])}
     assert changed == {"critic", "critic_target"}
+
+
+@pytest.mark.parametrize("profile", ["paper", "extended"])
+def test_follower_forward_and_forward_single_agree(profile):
+    """The training path (all followers at once) and the flight path (one vehicle's view, what the
+    ONNX graph runs) give the same action to float precision, teammates close enough that the
+    pair-geometry term is live, some masked, the leader valid and not."""
+    _, follower, _ = nets(profile, seed=3)
+    b, f = 8, 5
+    zl, zf, fm, _, _ = observations(b, f, obs_dim(profile), seed=4)
+    zf[..., 0] = zl[:, None, 0] + torch.linspace(-12, 12, f)  # a tight line around the leader
+    zf[..., 1] = zl[:, None, 1] + torch.linspace(5, -5, f)
+    fm[:, 0] = True
+    with torch.no_grad():
+        mu_all, ls_all = follower(zl, zf, fm)
+        for lead_ok in (True, False):
+            lv = torch.full((b,), lead_ok)
+            mu_all, ls_all = follower(zl, zf, fm, leader_valid=lv)
+            for i in range(f):
+                others = [j for j in range(f) if j != i]
+                mu, ls = follower.forward_single(zf[:, i], zl, zf[:, others], fm[:, others], lv)
+                ok = fm[:, i]
+                assert torch.allclose(mu[ok], mu_all[ok, i], atol=1e-5), (i, lead_ok)
+                assert torch.allclose(ls[ok], ls_all[ok, i], atol=1e-5), (i, lead_ok)

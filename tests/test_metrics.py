@@ -50,8 +50,10 @@ def test_summary_values_on_hand_made_records():
     assert s["smt"] == pytest.approx(0.5 * (300 + 500 + 100 + 1000) / 4)  # SR x mean length over all episodes
     assert s["mean_success_length"] == pytest.approx(400.0)
     assert s["collisions_by_cause"] == {"success": 2, "leader_collision": 1, "follower_collision": 0,
-                                        "leader_geofence": 0, "follower_geofence": 0, "truncated": 1}
-    assert s["min_separation"] == {"mean": pytest.approx(9.75), "min": 3.0}
+                                        "leader_geofence": 0, "follower_geofence": 0, "truncated": 1,
+                                        "vehicle_collision": 0}
+    assert s["min_separation"] == {"mean": pytest.approx(9.75), "median": 12.0, "p5": pytest.approx(4.35), "min": 3.0,
+                                   "below_5m": 1}
     assert s["path_length"]["mean"] == pytest.approx(950.0)
     for key in ("fkr", "fkr_per_follower", "smt", "mean_success_length"):
         lo, hi = s[f"{key}_ci"]

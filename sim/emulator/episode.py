@@ -54,6 +54,8 @@ class Episode:
     _next_step_time: float = 0.0
     _prev_collided: np.ndarray | None = None
     _prev_out: np.ndarray | None = None
+    _prev_states: np.ndarray | None = None  # vehicle states at the last evaluation: pairs are checked along the step
+    _prev_vcol: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
     def open_log(self, header: dict[str, Any]) -> None:
         """Start the JSON-lines log with its header (goal, obstacles, spawn: what the launcher needs)."""
@@ -92,7 +94,12 @@ class Episode:
         """Evaluate step_events on the current state, append the record, and return it with announcements:
         (vehicle index, text) for collision / geofence edges, (None, text) for the episode end (every vehicle)."""
         lead, fol = states[0], states[1:]
-        ev = step_events(lead, fol, np.ones(len(fol), dtype=bool), self.goal, self.obstacles, self.obstacle_mask)
+        prev = self._prev_states if self._prev_states is not None else states
+        w = self.world
+        ev = step_events(lead, fol, np.ones(len(fol), dtype=bool), self.goal, self.obstacles, self.obstacle_mask,
+                         prev_leader=prev[0], prev_followers=prev[1:], vehicle_collision_radius=w.vehicle_collision_radius,
+                         separation_radius=w.separation_radius)
+        self._prev_states = np.array(states, dtype=np.float64)
         outcome = int(ev.outcome)
         if outcome == RUNNING and self.step >= self.episode_steps:
             outcome = TRUNCATED
@@ -103,6 +110,11 @@ class Episode:
         prev_o = self._prev_out if self._prev_out is not None else np.zeros_like(out)
         for i in np.flatnonzero(collided & ~prev_c):
             texts.append((int(i), f"COLLISION: vehicle {i + 1} hit an obstacle"))
+        vcol = np.asarray(ev.vehicle_collision, dtype=bool)
+        prev_v = self._prev_vcol if self._prev_vcol.shape == vcol.shape else np.zeros_like(vcol)
+        for i in np.flatnonzero(vcol & ~prev_v):
+            texts.append((int(i), f"COLLISION: vehicle {i + 1} came within {w.vehicle_collision_radius:g} m of another vehicle"))
+        self._prev_vcol = vcol
         for i in np.flatnonzero(out & ~prev_o):
             texts.append((int(i), f"GEOFENCE: vehicle {i + 1} left the airspace"))
         self._prev_collided, self._prev_out = collided, out
@@ -110,7 +122,7 @@ class Episode:
             "type": "step", "step": self.step, "t": round(emu_time, 6), "t_episode": round(emu_time - self.start_time, 6),
             "vehicles": [t.__dict__ for t in truths], "goal": self.goal.tolist(),
             "obstacles": self.active_obstacles().tolist(), "outcome": outcome, "outcome_name": OUTCOME_NAMES[outcome],
-            "d_goal": float(ev.d_goal),
+            "d_goal": float(ev.d_goal), "min_pair_distance": float(ev.min_pair_distance),
         }
         self.records.append(record)
         self._write(record)
