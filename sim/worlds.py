@@ -7,6 +7,7 @@ expected, so a typo in a config never becomes a silent default."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.resources
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -15,7 +16,16 @@ from typing import Any
 
 from sim.contract import AIRSPACE_X, AIRSPACE_Y, PROFILES
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+
+def _config_dir() -> Path:
+    """configs/ as installed (the package `swarm_configs`), or beside sim/ in a checkout run without installing."""
+    try:
+        return Path(str(importlib.resources.files("swarm_configs")))
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parents[1] / "configs"
+
+
+CONFIG_DIR = _config_dir()
 WORLD_DIR = CONFIG_DIR / "worlds"
 
 
