@@ -227,7 +227,7 @@ class SitlRun:
         try:
             from sim.plotting import plot_episode
         except ImportError as exc:  # matplotlib is not part of the onboard install
-            self.say(f"no trajectory PNG ({exc}); install the [train] or [dev] extra for plots")
+            self.say(f"no trajectory PNG ({exc}); install the [sitl] extra for plots")
             return
         plot_episode(truth.trajectory(record, self.world.name), ep_dir / "trajectory.png",
                      title=f"SITL {self.world.name} seed {record.seed}: {record.outcome_name} after {record.length} steps")
