@@ -104,7 +104,8 @@ class ACMASAC(nn.Module):
             tq_l, tq_f = self.critic_target(b["nzl"], b["nzf"], b["nfm"], a_l2, a_f2 * b["nfm"].unsqueeze(-1))
             not_done = 1.0 - b["term"]
             y_l = b["rl"] * c.reward_scale_leader + c.gamma * not_done * (tq_l.min(0).values.float() - alpha[0] * lp_l2.float())
-            y_f = b["rf"] * c.reward_scale_follower + c.gamma * not_done.unsqueeze(-1) * (tq_f.min(0).values.float() - alpha[1] * lp_f2.float())
+            y_f = b["rf"] * c.reward_scale_follower + c.gamma * not_done.unsqueeze(-1) * (
+                tq_f.min(0).values.float() - alpha[1] * lp_f2.float())
         with autocast:
             q_l, q_f = self.critic(b["zl"], b["zf"], fm, b["al"], b["af"])
         q_l, q_f = q_l.float(), q_f.float()

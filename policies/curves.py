@@ -29,7 +29,8 @@ def load_episodes(run: Path) -> dict[str, np.ndarray]:
         rows = list(csv.DictReader(fh))
     if not rows:
         raise ValueError(f"{run / 'episodes.csv'} has no episodes yet")
-    cols = {k: np.array([float(r[k]) for r in rows]) for k in ("episode", "stage", "updates", "success", "fkr", "return", "length", "wall_s")}
+    keys = ("episode", "stage", "updates", "success", "fkr", "return", "length", "wall_s")
+    cols = {k: np.array([float(r[k]) for r in rows]) for k in keys}
     return cols
 
 

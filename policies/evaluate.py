@@ -195,7 +195,8 @@ def main(argv: list[str] | None = None) -> int:
                 if trajs:
                     path = base if len(results) == 1 else base.with_name(f"{base.stem}_{name}{base.suffix}")
                     plot_episode(trajs[0], path, title=f"{name} seed {trajs[0].seed}: {trajs[0].outcome_name}")
-        mp = Path(args.metrics_plot) if args.metrics_plot else (Path(args.plot).with_name(Path(args.plot).stem + "_metrics.png") if args.plot else None)
+        mp = Path(args.metrics_plot) if args.metrics_plot else (
+            Path(args.plot).with_name(Path(args.plot).stem + "_metrics.png") if args.plot else None)
         if mp:
             plot_metrics(results, mp, title=f"{args.policy} (p_drop={args.p_drop})")
     return 0

@@ -114,7 +114,9 @@ def verify_parity(policy: OnnxSwarmPolicy, learner: ACMASAC, max_followers: int,
             got = policy.leader_action(zl, zf, fm)
             worst["leader"] = max(worst["leader"], float(np.abs(ref - got).max()))
             m = zf.shape[1]
-            zs, zo, om = zf[:, 0], zf[:, 1:] if m > 1 else np.zeros((len(zl), 1, d), np.float32), fm[:, 1:] if m > 1 else np.zeros((len(zl), 1), bool)
+            zs = zf[:, 0]
+            zo = zf[:, 1:] if m > 1 else np.zeros((len(zl), 1, d), np.float32)
+            om = fm[:, 1:] if m > 1 else np.zeros((len(zl), 1), bool)
             ref = fol_graph(*(torch.from_numpy(x) for x in (zs, zl, zo, om, lv))).numpy()
             got = policy.follower_action(zs, zl, zo, om, lv)
             worst["follower"] = max(worst["follower"], float(np.abs(ref - got).max()))
@@ -146,7 +148,8 @@ def export_policy(checkpoint: str | Path, out: str | Path, evaluation: dict | No
         training = {"checkpoint": str(checkpoint), "commit": state.get("commit", "unknown"), "config": cfg,
                     "counters": state.get("counters", {}), "curriculum": state.get("curriculum", {}).get("history", []),
                     "sac": learner.cfg.to_dict()}
-        manifest = build_manifest(tmp, learner.cfg.profile, max_followers, cfg.get("run", {}).get("algorithm", "acmasac"), training, evaluation)
+        manifest = build_manifest(tmp, learner.cfg.profile, max_followers, cfg.get("run", {}).get("algorithm", "acmasac"),
+                                  training, evaluation)
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2, default=str))
         worst = verify_parity(OnnxSwarmPolicy(tmp), learner, max_followers)
         manifest["parity_max_abs_error"] = worst

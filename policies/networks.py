@@ -217,7 +217,8 @@ class TwinMLP(nn.Module):
     def __init__(self, sizes: list[int], fp32_output: bool = False) -> None:
         super().__init__()
         n = len(sizes) - 1
-        self.layers = nn.ModuleList(TwinLinear(a, b, fp32=fp32_output and i == n - 1) for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])))
+        self.layers = nn.ModuleList(TwinLinear(a, b, fp32=fp32_output and i == n - 1)
+                                    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for i, layer in enumerate(self.layers):

@@ -308,7 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-minutes", type=float, help="override run.max_minutes")
     ap.add_argument("--max-updates", type=int, help="override run.max_updates")
     ap.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
-                    help="override a config key (TOML value syntax), also on --resume, e.g. curriculum.max_episodes_per_stage=[400,300,300,300,9000]")
+                    help="override a config key (TOML value syntax), also on --resume, "
+                         "e.g. curriculum.max_episodes_per_stage=[400,300,300,300,9000]")
     args = ap.parse_args(argv)
     out = Path(args.out)
     if args.resume:
@@ -333,7 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     trainer = Trainer(cfg, out)
     if args.resume:
         trainer.restore(state)
-        print(f"[train] resumed {out} at stage {trainer.curriculum.stage}, {trainer.updates} updates, {trainer.episodes} episodes", flush=True)
+        print(f"[train] resumed {out} at stage {trainer.curriculum.stage}, {trainer.updates} updates, "
+              f"{trainer.episodes} episodes", flush=True)
         trainer.truncate_logs()
         with open(out / "resumes.jsonl", "a") as fh:  # what each session changed, for the record
             fh.write(json.dumps({"argv": sys.argv, "commit": git_commit(), "updates": trainer.updates, "set": args.set}) + "\n")

@@ -110,7 +110,8 @@ def validate_manifest(data: Any, where: str, root: Path | None = None, check_fil
     for role, inputs in (("leader", LEADER_INPUTS), ("follower", FOLLOWER_INPUTS)):
         entry = files[role]
         if not isinstance(entry, dict) or entry.get("inputs") != list(inputs):
-            raise ManifestError(f"{where}: files.{role}.inputs must be {list(inputs)}, got {entry.get('inputs') if isinstance(entry, dict) else entry!r}")
+            got = entry.get("inputs") if isinstance(entry, dict) else entry
+            raise ManifestError(f"{where}: files.{role}.inputs must be {list(inputs)}, got {got!r}")
         if check_files and root is not None:
             path = root / entry["path"]
             if not path.exists():

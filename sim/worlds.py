@@ -91,13 +91,15 @@ class WorldConfig:
         return build_world(data | overrides, source=f"{self.source} (overrides)", partial_keys=set(overrides))
 
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: (list(v) if isinstance(v, tuple) else v) for f in dataclasses.fields(self) if (v := getattr(self, f.name)) is not None and f.name != "source"}
+        return {f.name: (list(v) if isinstance(v, tuple) else v) for f in dataclasses.fields(self)
+                if (v := getattr(self, f.name)) is not None and f.name != "source"}
 
 
 _FIELDS = {f.name: f for f in dataclasses.fields(WorldConfig) if f.name != "source"}
 _CHOICES = {"observation_profile": PROFILES, "obstacle_motion": ("dynamic", "static"), "follower_spawn": ("near", "far"),
             "leader_speed_match": ("sum", "mean")}
-_INT_BOUNDS = {"followers": (1, MAX_FOLLOWERS), "obstacles": (0, 64), "max_followers": (1, 64), "max_obstacles": (0, 64), "episode_steps": (1, 1_000_000)}
+_INT_BOUNDS = {"followers": (1, MAX_FOLLOWERS), "obstacles": (0, 64), "max_followers": (1, 64), "max_obstacles": (0, 64),
+               "episode_steps": (1, 1_000_000)}
 _FLOAT_BOUNDS = {"noise_std": (0.0, 100.0), "obstacle_goal_clearance": (0.0, 1000.0), "obstacle_vehicle_clearance": (0.0, 1000.0),
                  "follower_edge_clearance": (0.0, 300.0), "follower_separation": (0.0, 100.0),
                  "vehicle_collision_radius": (0.0, 100.0), "separation_radius": (0.0, 200.0)}

@@ -5,7 +5,6 @@ goes quiet holds; a flight controller that goes silent is detected; malformed bu
 from __future__ import annotations
 
 import asyncio
-import math
 import socket
 import time
 from pathlib import Path

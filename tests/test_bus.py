@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from swarm_bridge.bus import Bus, GroundStation, obs_key
-from swarm_bridge.payload import (HEADER, MAGIC, Mission, ObsSample, PayloadError, decode_mission, decode_obs,
+from swarm_bridge.payload import (HEADER, Mission, ObsSample, PayloadError, decode_mission, decode_obs,
                                   decode_status, encode_mission, encode_obs, encode_status)
 
 

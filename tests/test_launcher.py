@@ -4,7 +4,6 @@ and leaves no child process and no port behind, on success and on Ctrl-C."""
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
 import socket

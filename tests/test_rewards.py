@@ -38,7 +38,8 @@ def test_goal_term(d, r_g):
     assert r_l == pytest.approx(BASE_L + 0.2 + r_g)
 
 
-@pytest.mark.parametrize("d, r_o", [(10.0, -500.0), (20.0 - EPS, -500.0), (20.0, -2.0), (30.0, -2.0), (40.0, -2.0), (40.0 + EPS, 0.0), (80.0, 0.0)])
+@pytest.mark.parametrize("d, r_o", [(10.0, -500.0), (20.0 - EPS, -500.0), (20.0, -2.0), (30.0, -2.0), (40.0, -2.0),
+                                    (40.0 + EPS, 0.0), (80.0, 0.0)])
 def test_obstacle_term(d, r_o):
     # obstacle north of the leader so the follower (10 m west) stays farther from it than the leader
     r_l, _ = scene(obstacles=[[L0[0], L0[1] + d]])

@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--truth-log", default=None, help="ground-truth JSON-lines log")
     p.add_argument("--episode-steps", type=int, default=None, help="step limit (default: the world's)")
     p.add_argument("--start-at-spawn-state", action="store_true",
-                   help="flying start: when the episode clock starts, vehicles take their spawn state (speed included), as in the simulator")
+                   help="flying start: when the episode clock starts, vehicles take their spawn state (speed included), "
+                        "as in the simulator")
     p.add_argument("--signing-key", default=None, help="key file (32 bytes, 64 hex, or passphrase); {sysid} allowed")
     p.add_argument("--allow-unsigned", action="store_true", help="with --signing-key, accept unsigned frames too")
     return p
