@@ -25,7 +25,7 @@ TRACE = Path(__file__).parent / "data" / "emulator_unicycle_trace.npz"
 TICK = 1.0 / 50.0
 VEL_YAWRATE, ACC_YAWRATE, VEL_TRACK = 1479, 1087, 3527
 NAN = math.nan
-UNICYCLE: dict = {}  # the airframe keyword, once it exists
+UNICYCLE = {"airframe": "unicycle"}
 
 
 class Script:

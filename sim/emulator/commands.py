@@ -67,6 +67,8 @@ def handle_command(ctx: VehicleContext, link, command: int, p: list[float]) -> i
         return veh.takeoff(p[6])
     if command == mavlink.MAV_CMD_NAV_LAND:
         return veh.land()
+    if command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+        return veh.return_to_launch()
     if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
         return _message_interval(ctx, p[0], p[1])
     if command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:

@@ -1,7 +1,8 @@
 """The emulator: N vehicles served by one asyncio loop, physics at a fixed tick of emulated time, real UDP links.
 
-Owns time (emulated = speed x wall), the fleet's unicycle step (sim.contract.step_dynamics, vectorised), the
-dispatch of inbound MAVLink to the vehicle it names, telemetry streaming and the episode clock."""
+Owns time (emulated = speed x wall), the fleet's horizontal step (sim.emulator.airframes: the paper's unicycle or a
+multirotor, vectorised), the dispatch of inbound MAVLink to the vehicle it names, telemetry streaming and the
+episode clock."""
 
 from __future__ import annotations
 
@@ -16,7 +17,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from sim.contract import LEADER, limits_for, step_dynamics, world_to_ned
+from sim.contract import LEADER, limits_for, world_to_ned
+from sim.emulator.airframes import AirframeConfig, make_fleet
 from sim.emulator.commands import handle_command, handle_set_mode
 from sim.emulator.episode import Episode, VehicleTruth
 from sim.emulator.mavlink import AUTOPILOT_COMPONENT, mavlink
@@ -29,7 +31,8 @@ from sim.emulator.signing import SigningPolicy, key_for
 from sim.emulator.spawning import swarm_spawn
 from sim.emulator.telemetry import BUILDERS, DEFAULT_RATES, FAST_STREAMS, Geodetic, Snapshot, StreamSchedule
 from sim.emulator.transport import Link, LinkCounters
-from sim.emulator.vehicle import Vehicle
+from sim.emulator.vehicle import MAX_TAKEOFF_ALT, MIN_TAKEOFF_ALT, Vehicle
+from sim.emulator.wind import WindConfig
 from sim.worlds import WorldConfig
 
 MAX_CATCHUP_TICKS = 50  # physics ticks per wake; beyond that the emulator slips rather than stalls its links
@@ -37,6 +40,8 @@ SLIP_AFTER_S = 0.25  # wall seconds behind schedule before the clock is re-ancho
 MAX_SLEEP_S = 0.05
 HEARTBEAT_PERIOD_S = 1.0  # wall time: MAVSDK times a system out after 3 s of wall time without one
 SIGNING_REFRESH_S = 1.0
+CLAMP_TOLERANCE = 1e-3  # m/s, rad/s: a setpoint this close to a limit is on it (float32 on the wire)
+MAX_EPISODE_STEPS = 1_000_000
 
 # Messages that carry target_system / target_component; others are for everyone.
 _TARGETED = {"COMMAND_LONG", "COMMAND_INT", "SET_POSITION_TARGET_LOCAL_NED", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
@@ -74,16 +79,106 @@ class EmulatorConfig:
     start_at_spawn_state: bool = False
     signing_key: bytes | str | Path | None = None  # 32-byte key, or a key file ({sysid} for one per vehicle)
     allow_unsigned: bool = False
+    # The airframe (sim.emulator.airframes). The API's default is the policy's unicycle, which every existing
+    # caller flies; the swarm-emulator command line defaults to the multirotor its flavours announce.
+    airframe: str = "unicycle"
+    velocity_tau: float = 0.5  # s, multirotor velocity time constant
+    tilt_max_deg: float | None = None  # multirotor tilt limit (None: the flavour's MPC_TILTMAX_AIR / ANGLE_MAX)
+    accel_max: float | None = None  # m/s^2 cap on the multirotor's horizontal acceleration (None: tilt only)
+    wind_speed: float = 0.0  # m/s steady wind
+    wind_from_deg: float = 0.0  # compass direction it blows from
+    wind_gust: float = 0.0  # m/s standard deviation of the gusts per axis
+    wind_gust_tau: float = 2.0  # s correlation time of the gusts
+    wind_seed: int | None = None  # None: the episode seed
+
+    def airframe_config(self) -> AirframeConfig:
+        wind = WindConfig(self.wind_speed, self.wind_from_deg, self.wind_gust, self.wind_gust_tau,
+                          self.seed if self.wind_seed is None else self.wind_seed)
+        return AirframeConfig(self.airframe, self.velocity_tau, self.tilt_max_deg, self.accel_max, wind=wind)
 
     def validate(self) -> None:
+        """Range-check everything that does not depend on the world (validate_fleet does the rest)."""
         if not (math.isfinite(self.speed) and 0.01 <= self.speed <= 1000):
             raise ValueError(f"speed must be in [0.01, 1000], got {self.speed}")
-        if not (1 <= self.tick_hz <= 2000) or not (0 <= self.telemetry_hz <= 2000):
-            raise ValueError("tick_hz must be in [1, 2000] and telemetry_hz in [0, 2000]")
+        if not (math.isfinite(self.tick_hz) and 1 <= self.tick_hz <= 2000):
+            raise ValueError(f"tick_hz must be in [1, 2000], got {self.tick_hz}")
+        if not (math.isfinite(self.telemetry_hz) and 0 <= self.telemetry_hz <= self.tick_hz):
+            raise ValueError(f"telemetry_hz must be in [0, tick_hz = {self.tick_hz:g}] (one message per stream and "
+                             f"tick at most), got {self.telemetry_hz}")
+        for name, hz in self.rates.items():
+            if not (math.isfinite(hz) and 0 <= hz <= self.tick_hz):
+                raise ValueError(f"rate of {name} must be in [0, tick_hz = {self.tick_hz:g}] Hz, got {hz}")
         if self.flavour not in ("px4", "ardupilot"):
             raise ValueError(f"flavour must be 'px4' or 'ardupilot', got {self.flavour!r}")
         if self.vehicles is not None and not 1 <= self.vehicles <= 1000:
             raise ValueError(f"vehicles must be in [1, 1000], got {self.vehicles}")
+        if not 0 <= self.seed < 2**63:
+            raise ValueError(f"seed must be in [0, 2^63), got {self.seed}")
+        if self.episode_steps is not None and not 1 <= self.episode_steps <= MAX_EPISODE_STEPS:
+            raise ValueError(f"episode_steps must be in [1, {MAX_EPISODE_STEPS}], got {self.episode_steps}")
+        for name in ("altitude_base", "altitude_step"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be finite, got {getattr(self, name)}")
+        for name in ("host", "send_host"):
+            _check_host(name, getattr(self, name))
+        self.home.validate()
+        self.airframe_config().validate()
+
+    def validate_fleet(self, n: int) -> None:
+        """The checks that need the vehicle count: port blocks and the altitude ladder."""
+        top = self.altitude_base + self.altitude_step * (n - 1)
+        for alt in (self.altitude_base, top):
+            if not MIN_TAKEOFF_ALT <= alt <= MAX_TAKEOFF_ALT:
+                raise ValueError(f"vehicle altitudes altitude_base + altitude_step * i must stay in "
+                                 f"[{MIN_TAKEOFF_ALT:g}, {MAX_TAKEOFF_ALT:g}] m, got {alt:g} m for {n} vehicles")
+        _check_port_block("bind_base", self.bind_base, n, zero_ok=True)
+        if self.send_base is not None:
+            _check_port_block("send_base", self.send_base, n)
+        if self.gcs_port is not None:
+            _check_port_block("gcs_port", self.gcs_port, 1)
+            _check_port_block("gcs_bind_base", self.gcs_bind_base, n, zero_ok=True)
+        for name, ports in (("bind_ports", self.bind_ports), ("send_ports", self.send_ports)):
+            if ports is None:
+                continue
+            if len(ports) != n:
+                raise ValueError(f"{name} needs one port per vehicle ({n}), got {len(ports)}")
+            for p in ports:
+                if p is not None and not 0 <= p <= 65535:
+                    raise ValueError(f"{name}: port {p} outside [0, 65535]")
+        if self.signing_key is not None and not isinstance(self.signing_key, bytes):
+            for sysid in range(1, n + 1):
+                try:
+                    key_for(self.signing_key, sysid)
+                except OSError as exc:
+                    raise ValueError(f"signing key {exc.filename}: {exc.strerror}") from None
+                except UnicodeDecodeError:
+                    raise ValueError(f"signing key {self.signing_key}: neither 32 raw bytes nor text") from None
+        elif isinstance(self.signing_key, bytes) and len(self.signing_key) != 32:
+            raise ValueError(f"signing key must be 32 bytes, got {len(self.signing_key)}")
+
+
+def _check_port_block(name: str, base: int, n: int, zero_ok: bool = False) -> None:
+    if zero_ok and base == 0:
+        return
+    if not 1 <= base <= 65536 - n:
+        raise ValueError(f"{name} {base}: ports {base}..{base + n - 1} must lie in [1, 65535]")
+
+
+def _check_host(name: str, host: str) -> None:
+    import ipaddress
+    try:
+        if ipaddress.ip_address(host).version != 4:
+            raise ValueError(f"{name} {host!r}: the emulator speaks IPv4 UDP")
+    except ValueError as exc:
+        if "IPv4" in str(exc):
+            raise
+        if host != "localhost":
+            raise ValueError(f"{name} {host!r} is not an IPv4 address") from None
+
+
+def _add_counters(total: LinkCounters, more: LinkCounters) -> None:
+    for f in dataclasses.fields(LinkCounters):
+        setattr(total, f.name, getattr(total, f.name) + getattr(more, f.name))
 
 
 class VehicleSession:
@@ -136,13 +231,14 @@ class Emulator:
         if world_n is None:
             from sim.worlds import load_world
             world_n = 1 + load_world(cfg.world).followers
+        cfg.validate_fleet(world_n)
         self.spawn = swarm_spawn(cfg.world, world_n, cfg.seed)
         self.n = world_n
         self.roles = self.spawn.roles
         self.state = self.spawn.states.copy()
         self.state[:, 2] = 0.0  # landed: the spawn speed is the simulator's, a multirotor on the ground is at rest
         self.omega = np.zeros(self.n)
-        self.omega_max = np.array([limits_for(int(r)).omega_max for r in self.roles])
+        self.airframe = cfg.airframe_config()
         self.tick = 1.0 / cfg.tick_hz
         self.emu_time = 0.0
         self.boot_wall = time.monotonic()
@@ -158,8 +254,9 @@ class Emulator:
             role = int(self.roles[i])
             alt = cfg.altitude_base + cfg.altitude_step * i
             veh = Vehicle(index=i, role=role, flavour=self.flavour,
-                          params=default_params(cfg.flavour, i + 1, limits_for(role), alt),
-                          cruise_altitude=alt, home_altitude_amsl=cfg.home.alt)
+                          params=default_params(cfg.flavour, i + 1, limits_for(role), alt, self.airframe),
+                          cruise_altitude=alt, home_altitude_amsl=cfg.home.alt, airframe=self.airframe.kind,
+                          home=(float(self.spawn.states[i, 0]), float(self.spawn.states[i, 1])))
             # stagger streams across vehicles so N vehicles do not all send in the same tick
             phase = (i / max(self.n, 1)) * (1.0 / max(cfg.telemetry_hz, 1.0))
             self.sessions.append(VehicleSession(self, veh, StreamSchedule(rates, 0.0, phase)))
@@ -167,7 +264,9 @@ class Emulator:
         self.episode = Episode(self.spawn.world, self.spawn.goal.copy(), self.spawn.obstacles.copy(),
                                self.spawn.obstacle_vel.copy(), self.spawn.obstacle_mask.copy(), int(steps),
                                Path(cfg.truth_log) if cfg.truth_log else None)
+        self.fleet = make_fleet(self.airframe, self.roles, [s.vehicle for s in self.sessions])
         self.on_ready: Callable[[dict[str, Any]], None] | None = None
+        self._closed_counters = LinkCounters()  # what links counted before they closed (the exit summary)
         self._links_open = False
         self._stopping = False
         self._ready = threading.Event()
@@ -214,6 +313,7 @@ class Emulator:
         for sess in self.sessions:
             for lk in sess.links:
                 lk.close()
+                _add_counters(self._closed_counters, lk.counters)
             sess.links.clear()
         self._links_open = False
 
@@ -237,14 +337,27 @@ class Emulator:
             "obstacles": self.episode.active_obstacles().tolist(),
             "obstacle_velocities": self.spawn.obstacle_vel[self.spawn.obstacle_mask].tolist(),
             "obstacle_motion": self.spawn.world.obstacle_motion, "signing": cfg.signing_key is not None,
-            "truth_log": str(cfg.truth_log) if cfg.truth_log else None, "vehicles": vehicles,
+            "truth_log": str(cfg.truth_log) if cfg.truth_log else None, "airframe": self.airframe_info(),
+            "vehicles": vehicles,
         }
+
+    def airframe_info(self) -> dict[str, Any]:
+        a = self.airframe
+        info: dict[str, Any] = {"kind": a.kind}
+        if a.kind == "multirotor":
+            info.update(velocity_tau=a.velocity_tau, tilt_max_deg=self.sessions[0].vehicle.tilt_limit_deg(),
+                        accel_max=a.accel_max)
+        if a.wind.enabled:
+            info["wind"] = dataclasses.asdict(a.wind)
+        return info
 
     # ---- state views ---------------------------------------------------------------------------------------
     def _snapshot(self, i: int) -> Snapshot:
+        fleet = self.fleet
+        tilt = (0.0, 0.0) if fleet.tilt is None else (float(fleet.tilt[i, 0]), float(fleet.tilt[i, 1]))
         return Snapshot(self.sessions[i].vehicle, self.state[i], float(self.omega[i]), self.spawn.states[i],
                         self.config.home, int(round(self.emu_time * 1000)),
-                        self.episode.active_obstacles())
+                        self.episode.active_obstacles(), fleet.velocity(i, self.state), tilt)
 
     def vehicle_state(self, i: int) -> dict[str, Any]:
         """Ground truth of vehicle i (index, sysid - 1): world x, y, v, psi, altitude, mode, armed."""
@@ -258,14 +371,15 @@ class Emulator:
         return self.episode.records
 
     def counters(self) -> dict[str, int]:
-        """Totals over every link: received, dropped by cause, sent."""
-        total = LinkCounters()
+        """Totals over every link, open or already closed: received, dropped by cause, sent; and the setpoints the
+        vehicles flew other than asked (clamped)."""
+        total = dataclasses.replace(self._closed_counters)
         for sess in self.sessions:
             for lk in sess.links:
-                for f in dataclasses.fields(LinkCounters):
-                    setattr(total, f.name, getattr(total, f.name) + getattr(lk.counters, f.name))
+                _add_counters(total, lk.counters)
         out = dataclasses.asdict(total)
         out["dropped"] = total.dropped
+        out["setpoints_clamped"] = sum(s.vehicle.setpoints_clamped for s in self.sessions)
         return out
 
     # ---- inbound -------------------------------------------------------------------------------------------
@@ -329,32 +443,36 @@ class Emulator:
         x, y, v, psi = self.state[veh.index]
         yaw_ned = float(world_to_ned(x, y, psi)[3])
         try:
-            sp = decode_setpoint(m, yaw_ned, veh.altitude)
+            sp = decode_setpoint(m, yaw_ned, veh.altitude, (float(x), float(y)))
+            if sp.kind == "position" and self.airframe.kind == "unicycle":
+                raise SetpointRejected("the unicycle flies velocity or acceleration setpoints, not positions")
         except SetpointRejected:
             link.counters.rejected += 1
             return
+        veh.note_setpoint(self._clamp(veh, sp))
         veh.receive_setpoint(sp, float(v), time.monotonic())
+
+    def _clamp(self, veh: Vehicle, sp) -> str | None:
+        """How the airframe will fly `sp` other than asked (None: as asked); clamps a target below the ground."""
+        lim = veh.limits
+        if sp.altitude_target is not None and sp.altitude_target < 0.0:
+            sp.altitude_target = 0.0
+            return "Setpoint below ground: clamped to the ground"
+        if sp.kind == "velocity" and sp.position is None:
+            floor = lim.v_min if self.airframe.kind == "unicycle" else 0.0
+            if sp.speed < floor - CLAMP_TOLERANCE or sp.speed > lim.v_max + CLAMP_TOLERANCE:
+                flown = min(max(sp.speed, floor), lim.v_max)
+                return f"Setpoint {sp.speed:.1f} m/s flown at {flown:.1f} ({self.airframe.kind})"
+        if sp.yaw_mode == "rate" and abs(sp.yaw_rate_ned) > lim.omega_max + CLAMP_TOLERANCE:
+            return f"Yaw rate {math.degrees(abs(sp.yaw_rate_ned)):.0f} deg/s flown at {math.degrees(lim.omega_max):.0f}"
+        return None
 
     # ---- time ----------------------------------------------------------------------------------------------
     def _physics(self, dt: float, now_wall: float) -> None:
-        n = self.n
-        ctrl = np.zeros((n, 2))
-        move = np.zeros(n, dtype=bool)
-        floor = np.zeros(n, dtype=bool)
-        for i, sess in enumerate(self.sessions):
-            c = sess.vehicle.tick(float(self.state[i, 2]), float(self.state[i, 3]), dt, now_wall)
-            move[i], floor[i] = c.move, c.enforce_min_speed
-            ctrl[i, 0], ctrl[i, 1] = c.u, c.omega
-        new = self.state.copy()
-        flying = move & floor
-        hovering = move & ~floor
-        if flying.any():
-            new[flying] = step_dynamics(self.state[flying], ctrl[flying], self.roles[flying], dt, True)
-        if hovering.any():
-            new[hovering] = step_dynamics(self.state[hovering], ctrl[hovering], self.roles[hovering], dt, False)
-        new[~move, 2] = 0.0
-        self.state = new
-        self.omega = np.where(move, np.clip(ctrl[:, 1], -self.omega_max, self.omega_max), 0.0)
+        st = self.state
+        guidance = [sess.vehicle.tick(float(st[i, 0]), float(st[i, 1]), float(st[i, 2]), float(st[i, 3]), dt, now_wall)
+                    for i, sess in enumerate(self.sessions)]
+        self.state, self.omega = self.fleet.step(st, guidance, dt)
         self.emu_time += dt
         ep = self.episode
         if not ep.finished:
@@ -363,6 +481,7 @@ class Emulator:
             ep.advance(dt, self.emu_time, all_flying)
             if ep.started and not was_started and self.config.start_at_spawn_state:
                 self.state = self.spawn.states.copy()
+                self.fleet.reset_to(self.state)
             if ep.due(self.emu_time):
                 truths = [VehicleTruth(s.vehicle.sysid, "leader" if s.vehicle.role == LEADER else "follower",
                                        *(float(a) for a in self.state[s.vehicle.index]), s.vehicle.altitude,

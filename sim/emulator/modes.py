@@ -1,6 +1,6 @@
 """Flight modes of the two flavours: custom_mode numbers, what each mode makes the vehicle do, heartbeat identity.
 
-PX4 packs (main << 16) | (sub << 24); ArduCopter numbers its modes; both tables are from MAVLINK.md."""
+PX4 packs (main << 16) | (sub << 24) (px4_custom_mode.h); ArduCopter numbers its modes (mode.h)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ class Behaviour(enum.Enum):
     SETPOINT = "setpoint"  # follow the offboard / guided setpoint stream
     TAKEOFF = "takeoff"
     LAND = "land"
+    RTL = "rtl"  # climb to the return altitude, fly home, land, disarm
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,7 @@ class Flavour:
     hold_mode: str  # where the stream-loss failsafe and the end of a takeoff go
     takeoff_mode: str | None  # PX4 has a TAKEOFF mode; ArduCopter climbs inside GUIDED
     land_mode: str
+    rtl_mode: str
     # PX4 refuses OFFBOARD without a live stream; ArduCopter enters GUIDED freely and brakes when the stream stops.
     setpoint_mode_needs_stream: bool
     # On stream loss PX4 switches mode (COM_OF_LOSS_T); ArduCopter stays in GUIDED and brakes (GUID_TIMEOUT).
@@ -75,14 +77,16 @@ def _px4(main: int, sub: int = 0) -> int:
 PX4 = Flavour(
     name="px4",
     autopilot=mavlink.MAV_AUTOPILOT_PX4,
-    modes={"POSCTL": _px4(3), "OFFBOARD": _px4(6), "HOLD": _px4(4, 3), "TAKEOFF": _px4(4, 2), "LAND": _px4(4, 6)},
+    modes={"POSCTL": _px4(3), "OFFBOARD": _px4(6), "HOLD": _px4(4, 3), "TAKEOFF": _px4(4, 2), "LAND": _px4(4, 6),
+           "RTL": _px4(4, 5)},
     behaviours={"POSCTL": Behaviour.HOLD, "OFFBOARD": Behaviour.SETPOINT, "HOLD": Behaviour.HOLD,
-                "TAKEOFF": Behaviour.TAKEOFF, "LAND": Behaviour.LAND},
+                "TAKEOFF": Behaviour.TAKEOFF, "LAND": Behaviour.LAND, "RTL": Behaviour.RTL},
     initial_mode="HOLD",
     setpoint_mode="OFFBOARD",
     hold_mode="HOLD",
     takeoff_mode="TAKEOFF",
     land_mode="LAND",
+    rtl_mode="RTL",
     setpoint_mode_needs_stream=True,
     stream_loss_switches_mode=True,
 )
@@ -90,14 +94,16 @@ PX4 = Flavour(
 ARDUPILOT = Flavour(
     name="ardupilot",
     autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
-    modes={"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "LAND": 9, "POSHOLD": 16, "BRAKE": 17},
+    modes={"STABILIZE": 0, "ALT_HOLD": 2, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "POSHOLD": 16, "BRAKE": 17},
     behaviours={"STABILIZE": Behaviour.HOLD, "ALT_HOLD": Behaviour.HOLD, "GUIDED": Behaviour.SETPOINT,
-                "LOITER": Behaviour.HOLD, "LAND": Behaviour.LAND, "POSHOLD": Behaviour.HOLD, "BRAKE": Behaviour.HOLD},
+                "LOITER": Behaviour.HOLD, "RTL": Behaviour.RTL, "LAND": Behaviour.LAND, "POSHOLD": Behaviour.HOLD,
+                "BRAKE": Behaviour.HOLD},
     initial_mode="STABILIZE",
     setpoint_mode="GUIDED",
     hold_mode="BRAKE",
     takeoff_mode=None,
     land_mode="LAND",
+    rtl_mode="RTL",
     setpoint_mode_needs_stream=False,
     stream_loss_switches_mode=False,
 )

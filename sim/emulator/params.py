@@ -1,7 +1,11 @@
 """A small, real parameter set per flavour and its wire encoding (PX4 bytewise ints, ArduPilot C-cast).
 
-Parameters that the emulator reads (stream-loss timeout, takeoff altitude, climb / land speed) change its
-behaviour when set; the role limits are reported read-only because they belong to sim.contract."""
+Parameters that the emulator reads (stream-loss timeout, takeoff altitude, climb / land / return speeds, tilt
+limit, return altitude) change its behaviour when set; the role limits are reported read-only because they belong
+to sim.contract. The airframe and the wind are reported read-only as SIM_* parameters, the prefix ArduPilot's
+SITL uses for what the simulator (not the autopilot) decides: SIM_AIRFRAME (0 unicycle, 1 multirotor), the
+unicycle's speed floor and ceiling SIM_V_MIN / SIM_V_MAX, the multirotor's velocity time constant SIM_VEL_TAU, and
+SIM_WIND_SPD / SIM_WIND_DIR / SIM_WIND_TURB / SIM_WIND_T / SIM_WIND_DRAG."""
 
 from __future__ import annotations
 
@@ -9,8 +13,13 @@ import math
 import struct
 from dataclasses import dataclass
 
+from typing import TYPE_CHECKING
+
 from sim.contract import RoleLimits
 from sim.emulator.mavlink import mavlink
+
+if TYPE_CHECKING:
+    from sim.emulator.airframes import AirframeConfig
 
 REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
 INT32 = mavlink.MAV_PARAM_TYPE_INT32
@@ -84,9 +93,28 @@ class ParamTable:
         return enumerate(self._params)
 
 
-def default_params(flavour: str, sysid: int, limits: RoleLimits, altitude: float) -> ParamTable:
+def sim_params(airframe: "AirframeConfig", limits: RoleLimits) -> list[Param]:
+    """The read-only SIM_* parameters: which airframe flies and what the wind does."""
+    out = [Param("SIM_AIRFRAME", 0 if airframe.kind == "unicycle" else 1, INT32, writable=False)]
+    if airframe.kind == "unicycle":
+        out += [Param("SIM_V_MIN", limits.v_min, writable=False), Param("SIM_V_MAX", limits.v_max, writable=False)]
+    else:
+        out += [Param("SIM_VEL_TAU", airframe.velocity_tau, writable=False)]
+    w = airframe.wind
+    out += [Param("SIM_WIND_SPD", w.speed, writable=False), Param("SIM_WIND_DIR", w.from_deg, writable=False),
+            Param("SIM_WIND_TURB", w.gust, writable=False), Param("SIM_WIND_T", w.gust_tau, writable=False),
+            Param("SIM_WIND_DRAG", airframe.wind_drag, writable=False)]
+    return out
+
+
+def default_params(flavour: str, sysid: int, limits: RoleLimits, altitude: float,
+                   airframe: "AirframeConfig | None" = None) -> ParamTable:
     """The parameter set of one vehicle: real names of the flavour, values from the world contract."""
+    from sim.emulator.airframes import AirframeConfig, default_tilt_deg
+
+    airframe = airframe or AirframeConfig()
     omega_deg = math.degrees(limits.omega_max)
+    tilt = airframe.tilt_max_deg if airframe.tilt_max_deg is not None else default_tilt_deg(flavour)
     if flavour == "px4":
         return ParamTable([
             Param("MAV_SYS_ID", sysid, INT32, writable=False),
@@ -100,7 +128,13 @@ def default_params(flavour: str, sysid: int, limits: RoleLimits, altitude: float
             Param("MPC_ACC_HOR_MAX", limits.u_max, writable=False),
             Param("MPC_YAWRAUTO_MAX", omega_deg, writable=False),
             Param("NAV_DLL_ACT", 0, INT32, low=0, high=6),
-        ], bytewise=True)
+            Param("MPC_Z_VEL_MAX_UP", 3.0, low=0.5, high=8.0),
+            Param("MPC_Z_VEL_MAX_DN", 1.5, low=0.5, high=4.0),
+            Param("MPC_XY_CRUISE", 5.0, low=1.0, high=limits.v_max),
+            Param("MPC_TILTMAX_AIR", tilt, low=20.0, high=89.0),
+            Param("RTL_RETURN_ALT", 60.0, low=0.0, high=500.0),
+            Param("NAV_ACC_RAD", 2.0, low=0.05, high=200.0),
+        ] + sim_params(airframe, limits), bytewise=True)
     return ParamTable([
         Param("SYSID_THISMAV", sysid, INT32, writable=False),
         Param("FRAME_CLASS", 1, INT32, writable=False),
@@ -113,4 +147,9 @@ def default_params(flavour: str, sysid: int, limits: RoleLimits, altitude: float
         Param("ATC_RATE_Y_MAX", omega_deg, writable=False),
         Param("ARMING_CHECK", 1, INT32, low=0, high=1 << 20),
         Param("FENCE_ENABLE", 0, INT32, low=0, high=1),
-    ], bytewise=False)
+        Param("WPNAV_SPEED_DN", 150.0, low=10.0, high=500.0),  # cm/s
+        Param("ANGLE_MAX", tilt * 100.0, low=1000.0, high=8000.0),  # cdeg
+        Param("RTL_ALT", 1500.0, low=30.0, high=300000.0),  # cm
+        Param("RTL_SPEED", 0.0, low=0.0, high=limits.v_max * 100.0),  # cm/s, 0: WPNAV_SPEED
+        Param("WPNAV_RADIUS", 200.0, low=5.0, high=1000.0),  # cm
+    ] + sim_params(airframe, limits), bytewise=False)

@@ -1,7 +1,8 @@
 """SET_POSITION_TARGET_LOCAL_NED: validating a setpoint and turning it into the unicycle's [u, omega] each tick.
 
-Frames and type masks are those of MAVLINK.md; the frame conversions and the velocity / yaw tracking
-laws are sim.contract's, so the emulator flies exactly the simulator's kinematics."""
+Frames and type masks are MAVLink's (a set bit ignores a field); the frame conversions and the velocity / yaw
+tracking laws are sim.contract's, so the unicycle airframe flies exactly the simulator's kinematics. Horizontal
+position targets are decoded too; only the multirotor airframe flies them (sim.emulator.airframes)."""
 
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ MAX_ACCEL = 100.0  # m/s^2
 MAX_YAW_RATE = 20.0  # rad/s
 MAX_ABS_YAW = 4 * math.pi
 MAX_Z = 10_000.0  # m
+MAX_XY = 100_000.0  # m, a horizontal position target
 
 
 class SetpointRejected(ValueError):
@@ -47,7 +49,7 @@ class SetpointRejected(ValueError):
 class Setpoint:
     """A decoded horizontal setpoint plus its vertical part, ready to be tracked."""
 
-    kind: str  # "velocity" or "acceleration"
+    kind: str  # "velocity", "acceleration" or "position" (a horizontal position target alone)
     speed: float = 0.0  # |v_sp| horizontal (velocity kind)
     direction: float = 0.0  # world heading of the velocity / acceleration vector
     accel: float = 0.0  # |a| horizontal (acceleration kind)
@@ -57,24 +59,35 @@ class Setpoint:
     u_hold: float = 0.0  # the acceleration chosen on arrival and held (velocity kind)
     altitude_target: float | None = None  # m up, from a z position setpoint
     climb_rate: float | None = None  # m/s up, from vz
+    position: tuple[float, float] | None = None  # world (x, y) target, whenever x and y were given
+    velocity_ff: tuple[float, float] | None = None  # world (vx, vy) feed-forward of a position target
 
 
 def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
-def decode_setpoint(msg, yaw_ned_now: float, altitude_now: float) -> Setpoint:
+def decode_setpoint(msg, yaw_ned_now: float, altitude_now: float,
+                    position_now: tuple[float, float] = (0.0, 0.0)) -> Setpoint:
     """Validate a SET_POSITION_TARGET_LOCAL_NED and express it in the world frame (body frames rotated by the
-    current yaw). Raises SetpointRejected for NaN/inf, out-of-range values, unknown frames or unsupported masks."""
+    current yaw; offset and body frames' positions relative to `position_now`, world x, y). Raises SetpointRejected
+    for NaN/inf, out-of-range values, unknown frames or unsupported masks."""
     frame, mask = int(msg.coordinate_frame), int(msg.type_mask)
     if frame not in LOCAL_FRAMES + BODY_FRAMES:
         raise SetpointRejected(f"frame {frame} not supported")
     use_vel = not mask & (IGNORE_VX | IGNORE_VY)
     use_acc = not mask & (IGNORE_AX | IGNORE_AY)
+    use_pos = not mask & (IGNORE_PX | IGNORE_PY)
     if not use_vel and use_acc and mask & FORCE_SET:
         raise SetpointRejected("force setpoints are not supported")  # as ArduCopter
+    if not (use_vel or use_acc or use_pos):
+        raise SetpointRejected(f"type_mask {mask:#x}: needs a horizontal position, velocity or acceleration")
     if not (use_vel or use_acc):
-        raise SetpointRejected(f"type_mask {mask:#x}: needs a horizontal velocity or acceleration")
+        sp = Setpoint(kind="position")
+        _decode_position(sp, msg, frame, yaw_ned_now, position_now)
+        _decode_yaw(sp, msg, mask)
+        _decode_vertical(sp, msg, mask, frame, altitude_now, use_vel=False)
+        return sp
     sp_yaw_mode = "track"
     if not mask & IGNORE_YAW_RATE:
         sp_yaw_mode = "rate"
@@ -101,6 +114,15 @@ def decode_setpoint(msg, yaw_ned_now: float, altitude_now: float) -> Setpoint:
         sp.speed = float(magnitude)
     else:
         sp.accel = float(magnitude)
+    _decode_vertical(sp, msg, mask, frame, altitude_now, use_vel)
+    if use_pos:  # position and velocity together: the velocity is the position target's feed-forward
+        _decode_position(sp, msg, frame, yaw_ned_now, position_now)
+        if use_vel:
+            sp.velocity_ff = (sp.speed * math.cos(sp.direction), sp.speed * math.sin(sp.direction))
+    return sp
+
+
+def _decode_vertical(sp: Setpoint, msg, mask: int, frame: int, altitude_now: float, use_vel: bool) -> None:
     if not mask & IGNORE_PZ:
         z = float(msg.z)
         if not (_finite(z) and abs(z) <= MAX_Z):
@@ -111,7 +133,36 @@ def decode_setpoint(msg, yaw_ned_now: float, altitude_now: float) -> Setpoint:
         if not (_finite(vz) and abs(vz) <= MAX_SPEED):
             raise SetpointRejected("vz not finite or out of range")
         sp.climb_rate = -vz
-    return sp
+
+
+def _decode_yaw(sp: Setpoint, msg, mask: int) -> None:
+    """Yaw of a position-only target: a rate, an absolute yaw, or (neither) hold the current heading."""
+    if not mask & IGNORE_YAW_RATE:
+        rate = float(msg.yaw_rate)
+        if not (_finite(rate) and abs(rate) <= MAX_YAW_RATE):
+            raise SetpointRejected("yaw rate not finite or out of range")
+        sp.yaw_mode, sp.yaw_rate_ned = "rate", rate
+    elif not mask & IGNORE_YAW:
+        yaw = float(msg.yaw)
+        if not (_finite(yaw) and abs(yaw) <= MAX_ABS_YAW):
+            raise SetpointRejected("yaw not finite or out of range")
+        sp.yaw_mode, sp.yaw_ned = "absolute", yaw
+    else:
+        sp.yaw_mode = "hold"
+
+
+def _decode_position(sp: Setpoint, msg, frame: int, yaw_ned_now: float, position_now: tuple[float, float]) -> None:
+    """World (x, y) of the target: LOCAL_NED is absolute; LOCAL_OFFSET_NED an offset in north / east; the body
+    frames an offset forward / right of the vehicle."""
+    px, py = float(msg.x), float(msg.y)
+    if not (_finite(px, py) and abs(px) <= MAX_XY and abs(py) <= MAX_XY):
+        raise SetpointRejected("position not finite or out of range")
+    if frame == mavlink.MAV_FRAME_LOCAL_NED:
+        sp.position = (py, px)  # north, east -> world x east, y north
+        return
+    if frame in BODY_FRAMES:
+        px, py = (float(v) for v in body_to_ned(px, py, yaw_ned_now))
+    sp.position = (position_now[0] + py, position_now[1] + px)
 
 
 def on_arrival(sp: Setpoint, v: float, role: int) -> None:

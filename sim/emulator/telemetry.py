@@ -17,6 +17,7 @@ from sim.emulator.mavlink import mavlink
 from sim.emulator.vehicle import Vehicle
 
 EARTH_RADIUS = 6_378_137.0  # m, WGS-84 equatorial radius; flat-earth is exact enough over 700 m
+POLE_MARGIN_M = 5_000.0  # m: the airspace and whatever flies out of it stay this far from home
 SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
            | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
            | mavlink.MAV_SYS_STATUS_SENSOR_GPS | mavlink.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
@@ -40,10 +41,27 @@ class Geodetic:
     lon: float = 8.545594
     alt: float = 488.0  # m AMSL
 
+    def validate(self) -> None:
+        """Refuse what no GPS message can carry: latitude outside (-90, 90) (and near enough a pole that the flat-
+        earth conversion of the airspace would cross it), longitude outside [-180, 180], absurd altitudes."""
+        if not all(math.isfinite(v) for v in (self.lat, self.lon, self.alt)):
+            raise ValueError(f"home must be finite, got {self.lat} {self.lon} {self.alt}")
+        if not -90.0 < self.lat < 90.0:
+            raise ValueError(f"home latitude must be in (-90, 90) degrees, got {self.lat:g}")
+        if not -180.0 <= self.lon <= 180.0:
+            raise ValueError(f"home longitude must be in [-180, 180] degrees, got {self.lon:g}")
+        if not -1000.0 <= self.alt <= 10_000.0:
+            raise ValueError(f"home altitude must be in [-1000, 10000] m AMSL, got {self.alt:g}")
+        if abs(self.lat) + math.degrees(POLE_MARGIN_M / EARTH_RADIUS) >= 90.0:
+            raise ValueError(f"home latitude {self.lat:g} is within {POLE_MARGIN_M / 1000:g} km of a pole: "
+                             "the airspace's flat-earth conversion would cross it")
+
     def to_global(self, north: float, east: float) -> tuple[int, int]:
         """(lat, lon) in degE7 of a local NED point."""
         lat = self.lat + math.degrees(north / EARTH_RADIUS)
         lon = self.lon + math.degrees(east / (EARTH_RADIUS * math.cos(math.radians(self.lat))))
+        if not -180.0 <= lon < 180.0:  # across the antimeridian
+            lon = (lon + 180.0) % 360.0 - 180.0
         return int(round(lat * 1e7)), int(round(lon * 1e7))
 
 
@@ -58,12 +76,17 @@ class Snapshot:
     home: Geodetic
     boot_ms: int  # emulated milliseconds since start, so rates computed from it match the kinematics
     obstacles: np.ndarray  # (O, 2) active obstacle centres
+    velocity: tuple[float, float] | None = None  # world ground velocity when it is not v along psi (multirotor, wind)
+    tilt: tuple[float, float] = (0.0, 0.0)  # roll, pitch (rad)
 
 
 def _ned(s: Snapshot):
     x, y, v, psi = (float(a) for a in s.state)
     n, e, d, yaw = world_to_ned(x, y, psi, s.vehicle.altitude)
-    vn, ve = world_velocity_to_ned(v, psi)
+    if s.velocity is None:
+        vn, ve = world_velocity_to_ned(v, psi)
+    else:
+        ve, vn = s.velocity  # world x east, y north
     return float(n), float(e), float(d), float(yaw), float(vn), float(ve), -s.vehicle.climb_rate_now
 
 
@@ -83,7 +106,7 @@ def sys_status(mav, s: Snapshot):
 
 def attitude(mav, s: Snapshot):
     _, _, _, yaw, _, _, _ = _ned(s)
-    return mav.attitude_encode(s.boot_ms, 0.0, 0.0, yaw, 0.0, 0.0, float(turn_rate_to_ned(s.omega)))
+    return mav.attitude_encode(s.boot_ms, s.tilt[0], s.tilt[1], yaw, 0.0, 0.0, float(turn_rate_to_ned(s.omega)))
 
 
 def local_position_ned(mav, s: Snapshot):
