@@ -1,4 +1,4 @@
-"""AC-MASAC: multi-agent soft actor-critic with role-aware attention (SPEC.md "Learner").
+"""AC-MASAC: multi-agent soft actor-critic with role-aware attention (docs/world.md, Learner).
 
 One dataclass of hyperparameters, one learner class, one update function to read top to bottom.
 The update is made fast without changing what it computes: twin critics as one batched pass,
@@ -22,7 +22,7 @@ UPDATE_METRICS = ("loss_q_leader", "loss_q_follower", "loss_pi_leader", "loss_pi
 
 @dataclass
 class SACConfig:
-    """Every learner hyperparameter in one place (paper appendix; reward scales are ours)."""
+    """Every learner hyperparameter in one place (the AC-MASAC paper's appendix; reward scales are ours)."""
 
     profile: str = "paper"
     gamma: float = 0.99

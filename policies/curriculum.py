@@ -1,7 +1,8 @@
 """The curriculum manager: five stages, advanced on a sliding window of training episodes.
 
 Advance when, over the last W episodes, SR >= theta_SR, the coefficient of variation of the
-episode return <= theta_CV and FKR >= theta_FKR; a per-stage episode cap also advances (SPEC.md)."""
+episode return <= theta_CV and FKR >= theta_FKR; a per-stage episode cap also advances
+(docs/world.md, Learner)."""
 
 from __future__ import annotations
 

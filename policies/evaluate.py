@@ -1,4 +1,4 @@
-"""`swarm-eval`: score a policy on a world with the metrics of SPEC.md, through onnxruntime.
+"""`swarm-eval`: score a policy on a world with the metrics of docs/world.md, through onnxruntime.
 
     swarm-eval --policy policies/pretrained/acmasac --world world5 --episodes 100 --seed 0 \
                --json out.json --plot out.png [--p-drop 0.2 --drop-mode mask|hold]
@@ -63,7 +63,7 @@ def load_policy(path: str | Path):
 
 
 class PacketDropout:
-    """Each agent misses each teammate's update with probability p per step (SPEC.md Robustness).
+    """Each agent misses each teammate's update with probability p per step (docs/world.md, Learner).
 
     mode "mask": a missed teammate is masked for that step; "hold": its last received value is used
     (masked until a first value arrives)."""

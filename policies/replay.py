@@ -2,7 +2,7 @@
 
 Transitions are stored padded to the maximum follower count with masks. A batch at stage k
 draws rho_old(k) = max(base - decay (k - 1), min) of its samples from the union of the earlier
-stages' buffers and the rest from stage k's own (SPEC.md)."""
+stages' buffers and the rest from stage k's own (docs/world.md, Learner)."""
 
 from __future__ import annotations
 

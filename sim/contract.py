@@ -14,7 +14,7 @@ from typing import Final
 import numpy as np
 
 # ---------------------------------------------------------------------------------------------
-# Time, airspace and event radii (SPEC.md "World"; shared by simulator, emulator and agent).
+# Time, airspace and event radii (docs/world.md; shared by simulator, emulator and agent).
 # ---------------------------------------------------------------------------------------------
 DT: Final[float] = 0.1  # s, one control step
 AIRSPACE_X: Final[float] = 700.0  # m, x in [0, AIRSPACE_X] (east)
@@ -135,7 +135,7 @@ def step_dynamics(
 
 # ---------------------------------------------------------------------------------------------
 # Frames: world (x east, y north, psi CCW from east) <-> MAVLink LOCAL_NED (x north, y east, z down,
-# yaw 0 = north, clockwise positive). MAVLINK.md "Frames and conventions".
+# yaw 0 = north, clockwise positive). docs/world.md, Units and frames.
 # ---------------------------------------------------------------------------------------------
 def world_to_ned(x, y, psi, altitude=0.0):
     """World position, heading and altitude -> (north, east, down, yaw_ned)."""
@@ -204,7 +204,7 @@ def yaw_setpoint_to_turn_rate(psi: float, yaw_target_ned: float, role: int, dt: 
 
 
 # ---------------------------------------------------------------------------------------------
-# Observations (SPEC.md "Observations" and "Observation profiles").
+# Observations and the two observation profiles (docs/world.md, Observations).
 # ---------------------------------------------------------------------------------------------
 PROFILES: Final = ("paper", "extended")
 LEADER_OBS_FIELDS: Final = ("x", "y", "v", "psi", "goal_x", "goal_y", "obstacle_flag")

@@ -1,4 +1,4 @@
-"""Episode metrics of SPEC.md "Metrics": per-episode records, scoring a trajectory, and summaries.
+"""Episode metrics (docs/world.md, Metrics): per-episode records, scoring a trajectory, and summaries.
 
 One definition serves the simulator (records from `info["episode"]`), the SITL launcher (records
 scored from an emulator log with `score_trajectory`, which repeats the env's own accounting step by
@@ -211,7 +211,7 @@ def bootstrap_interval(
 
 
 def summarize(records: Iterable[EpisodeRecord], n_boot: int = 2000, seed: int = 0) -> dict[str, Any]:
-    """SR, FKR, SMT and the rest of SPEC.md "Metrics" over a set of episodes, with 95% CIs.
+    """SR, FKR, SMT and the rest of docs/world.md, Metrics, over a set of episodes, with 95% CIs.
 
     SR uses the Wilson interval; the others a seeded percentile bootstrap over episodes. SMT is
     SR x mean episode length over all episodes (the paper's definition), its interval from

@@ -1,4 +1,5 @@
-"""Per-step rewards of the Leader and the Followers: the paper's eqs. 2-9, plus the separation terms.
+"""Per-step rewards of the Leader and the Followers: the AC-MASAC paper's eqs. 2-8, plus the separation terms
+(docs/world.md, Rewards).
 
 Raw values: a learner that wants them scaled does it itself and records the scale."""
 

@@ -45,7 +45,7 @@ def _first_valid(valid: np.ndarray) -> np.ndarray:
 
 
 def spawn(world: WorldConfig, seeds: np.ndarray) -> Scenario:
-    """Draw K initial scenarios, one per seed (SPEC.md "Spawns")."""
+    """Draw K initial scenarios, one per seed (docs/world.md, Spawns)."""
     seeds = np.atleast_1d(np.asarray(seeds, dtype=np.uint64))
     K, F, O = len(seeds), world.max_followers, world.max_obstacles
     rows = np.arange(K)

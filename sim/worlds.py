@@ -39,7 +39,7 @@ MAX_FOLLOWERS = 64  # the largest follower count a world may declare
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """One world (SPEC.md "World"). Defaults are the `paper` profile of world5."""
+    """One world (docs/world.md). Defaults are the `paper` profile of world5."""
 
     name: str = "world5"
     followers: int = 5
@@ -69,7 +69,7 @@ class WorldConfig:
     goal_y: Range = (400.0, 525.0)
     # (decision, beyond the paper) r_s1, the leader's speed-match reward: "sum" over followers (the
     # paper) or their "mean". The sum grows with the follower count until, at 4-5 followers, staying
-    # alive and matched outweighs reaching the goal (see the issue-3 notes); the mean keeps it at 1.
+    # alive and matched outweighs reaching the goal (docs/world.md, Rewards); the mean keeps it at 1.
     leader_speed_match: str = "sum"
     # (decision, beyond the paper) vehicle-to-vehicle separation, see sim.events: a pair closer than
     # vehicle_collision_radius at any moment of a step ends the episode (vehicle_collision); pairs

@@ -252,7 +252,7 @@ class Agent:
         await self._until(lambda: st.armed, 5.0, "the heartbeat to report armed")
 
         self._transition(State.TAKING_OFF)
-        if fam.name == "px4":  # PX4 takes p7 as AMSL and NaN for "default" (MAVLINK.md)
+        if fam.name == "px4":  # PX4 takes p7 as AMSL and NaN for "default" (docs/mavlink.md)
             alt = (st.home_amsl + cfg.altitude) if (cfg.altitude is not None and st.home_amsl is not None) else math.nan
             params = [math.nan] * 6 + [alt]
         else:

@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-os.environ["MAVLINK20"] = "1"  # MAVLink 2 framing (MAVLINK.md); pymavlink reads this at import
+os.environ["MAVLINK20"] = "1"  # MAVLink 2 framing (docs/mavlink.md); pymavlink reads this at import
 
 from pymavlink import mavutil  # noqa: E402
 

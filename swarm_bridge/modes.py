@@ -1,6 +1,6 @@
 """Flight-mode names of the two autopilot families the agent flies with, and the messages that request them.
 
-Numbers are MAVLINK.md's (PX4 custom_mode = (main << 16) | (sub << 24); ArduCopter's own numbering). Kept apart
+Numbers as in docs/mavlink.md (PX4 custom_mode = (main << 16) | (sub << 24); ArduCopter's own numbering). Kept apart
 from the emulator's table on purpose: the agent speaks to real flight controllers, and the tests check the two agree."""
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ class AutopilotFamily:
 
 PX4 = AutopilotFamily("px4", PX4_MODES, "OFFBOARD", "HOLD", "LAND", takeoff_in_setpoint_mode=False,
                       stream_before_mode=True)
-# BRAKE is what MAVSDK 4.1 sends for "hold" on ArduCopter (MAVLINK.md): stop now, hold position.
+# BRAKE is what MAVSDK 4.1 sends for "hold" on ArduCopter (docs/mavlink.md): stop now, hold position.
 ARDUPILOT = AutopilotFamily("ardupilot", ARDUCOPTER_MODES, "GUIDED", "BRAKE", "LAND", takeoff_in_setpoint_mode=True,
                             stream_before_mode=False)
 

@@ -1,7 +1,7 @@
 """The setpoint converter: a policy action [u m/s^2, omega rad/s] -> one SET_POSITION_TARGET_LOCAL_NED.
 
 Velocity + yaw rate (type_mask 1479, frame LOCAL_NED) by default, acceleration + yaw rate (1087) on request, both
-from MAVLINK.md; the horizontal part is sim.contract's action_to_velocity_setpoint, so the emulator inverts exactly
+in docs/mavlink.md; the horizontal part is sim.contract's action_to_velocity_setpoint, so the emulator inverts exactly
 what the simulator flies. Altitude is held per vehicle. A non-finite or out-of-range action is refused, not clipped:
 it means the policy is broken, and the agent must hold instead of flying it."""
 

@@ -22,7 +22,7 @@ SPEED = 10.0
 TICK = 1.0 / 50.0
 PX4_HOLD, PX4_OFFBOARD, PX4_TAKEOFF = 50593792, 393216, 33816576
 AP_GUIDED, AP_BRAKE, AP_STABILIZE = 4, 17, 0
-VEL_YAWRATE, ACC_YAWRATE, VEL_TRACK = 1479, 1087, 3527  # type masks (MAVLINK.md); 3527: velocity, no yaw at all
+VEL_YAWRATE, ACC_YAWRATE, VEL_TRACK = 1479, 1087, 3527  # type masks (docs/mavlink.md); 3527: velocity, no yaw at all
 
 
 class Client:

@@ -1,4 +1,4 @@
-"""Every branch of every reward term of SPEC.md, at and around its threshold.
+"""Every branch of every reward term of docs/world.md, at and around its threshold.
 
 A base scene where every term but the one under test has a known value: leader mid-airspace at
 15 m/s, one follower 10 m behind at the same speed, goal 200 m east, no obstacle."""

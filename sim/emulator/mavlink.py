@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import os
 
-# pymavlink chooses MAVLink 1 or 2 framing from this variable at import time (MAVLINK.md).
+# pymavlink chooses MAVLink 1 or 2 framing from this variable at import time (docs/mavlink.md).
 os.environ["MAVLINK20"] = "1"
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
