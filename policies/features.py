@@ -1,6 +1,6 @@
 """In-graph observation normalisation: raw SI z vectors -> well-scaled network inputs.
 
-The exported ONNX graph contains this transform, so a vehicle feeds raw observations. The paper's
+The exported ONNX graph contains this transform, so a vehicle feeds raw observations. The AC-MASAC paper's
 encoders read the 7 raw components; ours read the same information re-expressed: heading as
 (cos, sin) so it has no jump at +-pi, and the goal / leader / obstacle relative to the vehicle in
 its own heading frame, because that is what steering needs. A few derived inputs, no new ones."""

@@ -6,7 +6,7 @@ context attention over the leader and the other followers (plus self). Critic: t
 networks evaluated as one batched computation (weights stacked on a leading axis of 2), each with
 a leader branch and a follower branch over (observation, action) pairs. Keys and values are
 projected once per entity; every query keeps at least its own token valid, so an all-masked
-teammate set still gives finite outputs. Sizes follow the paper's appendix table.
+teammate set still gives finite outputs. Sizes follow the AC-MASAC paper's appendix table (docs/world.md, Learner).
 
 Beyond the paper: every attention block also sees the pairwise geometry of each (query, key) pair
 (policies.features.relative_features), projected linearly and added to that key and value. A

@@ -3,7 +3,7 @@
 The simulator's rewards and terminations, the emulator's collision reports and the SITL
 scorer all read these same definitions.
 
-Vehicle-to-vehicle separation (a decision beyond the paper, whose world never checks it): every
+Vehicle-to-vehicle separation (a decision beyond the AC-MASAC paper, whose world never checks it; docs/world.md): every
 pair of active vehicles is checked at its closest approach *during* the step, along both
 vehicles' straight segments from the previous to the new position, because at 30 m/s a vehicle
 moves 3 m per step and two end points can straddle a near miss. A pair closer than the world's

@@ -214,7 +214,7 @@ def summarize(records: Iterable[EpisodeRecord], n_boot: int = 2000, seed: int = 
     """SR, FKR, SMT and the rest of docs/world.md, Metrics, over a set of episodes, with 95% CIs.
 
     SR uses the Wilson interval; the others a seeded percentile bootstrap over episodes. SMT is
-    SR x mean episode length over all episodes (the paper's definition), its interval from
+    SR x mean episode length over all episodes (the AC-MASAC paper's definition), its interval from
     resampling episodes jointly. `mean_success_length` is None without a success."""
     recs = list(records)
     n = len(recs)
