@@ -81,7 +81,7 @@ def test_interface_pages_match_the_code():
     for mask in (MASK_VELOCITY_YAW_RATE, MASK_ACCEL_YAW_RATE):
         assert f"| {mask} (0x{mask:04X})" in mav
     bus = (DOCS / "bus.md").read_text()
-    assert payload.HEADER.size == 17 and "17-byte header" in bus
+    assert f"{payload.HEADER.size}-byte header" in bus, "docs/bus.md must describe the observation header payload.py writes"
     fields = re.findall(r"\d*[a-zA-Z]", payload.HEADER.format)  # "<2sBBHHIIB" -> 2s, B, B, H, ...
     for i, code in enumerate(fields):
         offset, size = struct.calcsize("<" + "".join(fields[:i])), struct.calcsize("<" + code)
