@@ -3,9 +3,13 @@ setpoint converter. It owns when to command, what to command, and every failsafe
 
     CONNECTING -> WAIT_HEALTH -> ARMING -> TAKING_OFF -> PRESTREAM (PX4: setpoints stream before OFFBOARD) -> READY
     -> (mission active) ENGAGING -> FLYING -> (mission end) HOLDING | LANDING
+A follower passes WAIT_LEADER (still streaming on PX4) until it has heard its leader: READY means ready to fly.
 Failsafes: a teammate older than stale_s is masked; a follower whose leader is older than leader_lost_s holds; a
 non-finite or out-of-range policy output holds; a flight controller silent for link_timeout_s -> LINK_LOST (no more
-commands; HOLDING if it comes back). Every transition is logged and published on the status key.
+commands; HOLDING if the same boot comes back); a flight controller that rebooted (swarm_bridge.boot: clock going
+back, a boot heartbeat, a disarm nobody asked for) -> FC_REBOOT, for good: no command ever goes to the new boot,
+and the agent no longer publishes an observation its teammates would fly by. Every transition is logged and
+published on the status key.
 
 The control tick follows the flight controller's clock: it runs on the LOCAL_POSITION_NED whose time_boot_ms reaches
 the next multiple of 1/rate_hz, inside the socket's read callback (no queue, no await between the state arriving and
@@ -25,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.contract import DT, FOLLOWER, LEADER
+from swarm_bridge.auth import BusAuth
 from swarm_bridge.bus import Bus
 from swarm_bridge.link import LinkError, MavLink, SigningConfig, mavlink
 from swarm_bridge.payload import (FLAG_HOLDING, FLAG_NO_MISSION, FLAG_POLICY, FLAG_SENSOR_STALE, Mission, ObsSample)
@@ -38,6 +43,7 @@ RESULT_ACCEPTED = 0
 class State(str, enum.Enum):
     CONNECTING = "connecting"
     WAIT_HEALTH = "wait_health"
+    WAIT_LEADER = "wait_leader"
     ARMING = "arming"
     TAKING_OFF = "taking_off"
     PRESTREAM = "prestream"
@@ -47,11 +53,12 @@ class State(str, enum.Enum):
     HOLDING = "holding"
     LANDING = "landing"
     LINK_LOST = "link_lost"
+    FC_REBOOT = "fc_reboot"
     FAILED = "failed"
     STOPPED = "stopped"
 
 
-STREAMING_STATES = (State.PRESTREAM, State.READY, State.ENGAGING)  # PX4 wants setpoints before OFFBOARD
+STREAMING_STATES = (State.PRESTREAM, State.WAIT_LEADER, State.READY, State.ENGAGING)  # PX4 wants setpoints before OFFBOARD
 
 
 @dataclass
@@ -79,9 +86,13 @@ class AgentConfig:
     health_timeout_s: float = 60.0
     takeoff_timeout_s: float = 120.0
     target_system: int | None = None  # None: the first autopilot heard
+    target_component: int = 1
+    fc_address: str | None = None  # HOST:PORT of the flight controller on a udpin link; None: the first heartbeat's
     signing_key: str | None = None
     allow_unsigned: bool = False
     swarm_size: int | None = None  # checked against the policy's max_followers when given
+    keys: str | None = None  # swarm key directory (swarm-keys): signed bus; None: unsigned (insecure) bus
+    zenoh_config: str | None = None  # Zenoh JSON5 config file instead of the built-in peer setup
 
     def validate(self) -> None:
         if self.role not in ROLE_NAMES:
@@ -112,11 +123,16 @@ class Agent:
         self.role = ROLE_NAMES[cfg.role]
         self.log = logging.getLogger(f"swarm_bridge.agent.{cfg.uav_id}")
         self.policy = OnboardPolicy(cfg.policy, self.role, cfg.swarm_size)
+        self.auth = self._bus_auth(cfg)
         signing = SigningConfig(cfg.signing_key, cfg.allow_unsigned) if cfg.signing_key else None
-        self.link = MavLink(cfg.connect, target_system=cfg.target_system, signing=signing)
+        self.link = MavLink(cfg.connect, target_system=cfg.target_system, signing=signing,
+                            target_component=cfg.target_component, peer=cfg.fc_address)
+        self.link.on_reboot = self._on_fc_reboot
         self.bus = Bus(cfg.swarm, cfg.uav_id, self.policy.dim, vehicle_clock=lambda: self.link.state.t_ms,
                        listen=cfg.zenoh_listen, connect=cfg.zenoh_connect, multicast=cfg.zenoh_multicast,
-                       on_mission=self._on_mission_thread)
+                       on_mission=self._on_mission_thread, auth=self.auth, config_file=cfg.zenoh_config)
+        self.leader_id = self.auth.roster.leader_id if self.auth is not None else None
+        self.fc_reboot_reason: str | None = None
         self.state = State.CONNECTING
         self.reason = ""
         self.transitions: list[tuple[float, str, str, str]] = []  # (wall, from, to, reason)
@@ -141,6 +157,21 @@ class Agent:
         self._sequence: asyncio.Task | None = None
         self._side_tasks: set[asyncio.Task] = set()
 
+    @staticmethod
+    def _bus_auth(cfg: AgentConfig) -> BusAuth | None:
+        """This vehicle's key and the swarm's roster, checked against what the agent was told it is."""
+        if cfg.keys is None:
+            return None
+        auth = BusAuth.from_key_dir(cfg.keys, cfg.uav_id)
+        member = auth.roster.members[cfg.uav_id]
+        if member.role != cfg.role:
+            raise ValueError(f"{cfg.keys}: uav {cfg.uav_id} is the {member.role} in the roster of swarm "
+                             f"{auth.roster.swarm!r}, not a {cfg.role}")
+        if auth.roster.swarm != cfg.swarm:
+            raise ValueError(f"{cfg.keys}: the roster is for swarm {auth.roster.swarm!r}, this agent flies in "
+                             f"swarm {cfg.swarm!r}")
+        return auth
+
     # ---- state machine --------------------------------------------------------------------------------------
     def _transition(self, new: State, reason: str = "") -> None:
         old = self.state
@@ -158,7 +189,8 @@ class Agent:
                 "mode": st.mode, "armed": st.armed, "t_ms": st.t_ms, "seq": self.seq,
                 "x": _num(st.x), "y": _num(st.y), "speed": _num(st.v), "psi": _num(st.psi), "alt": _num(st.altitude),
                 "setpoints": self.link.counters.sent_setpoints, "policy_ticks": self.policy_ticks,
-                "bus": self.bus.counters()}
+                "bus": self.bus.counters(), "link": self.link.counter_dict(), "signed_bus": self.auth is not None,
+                "leader_heard": None if self.role == LEADER else self.bus.leader_heard(st.t_ms, self.leader_lost_ms)}
 
     def _publish_status(self) -> None:
         if self.bus.session is not None:
@@ -250,6 +282,7 @@ class Agent:
             await self._require(link.set_mode(fam.setpoint_mode), f"mode {fam.setpoint_mode}")
         await self._require(link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1), "arm")
         await self._until(lambda: st.armed, 5.0, "the heartbeat to report armed")
+        link.boot.expect_armed = True  # from here on, a disarm nobody asked for means a new boot
 
         self._transition(State.TAKING_OFF)
         if fam.name == "px4":  # PX4 takes p7 as AMSL and NaN for "default" (docs/mavlink.md)
@@ -267,6 +300,12 @@ class Agent:
             self._transition(State.PRESTREAM)
             await self._until(lambda: self._prestream_sent >= 3 and st.t_ms - self._prestream_from_ms
                               >= cfg.prestream_s * 1000.0, cfg.takeoff_timeout_s, "the setpoint stream")
+        if self.role == FOLLOWER and not self.bus.leader_heard(st.t_ms, self.leader_lost_ms):
+            # a follower that never heard its leader would hold the moment the mission starts
+            who = f"leader {self.leader_id}" if self.leader_id is not None else "a leader"
+            self._transition(State.WAIT_LEADER, f"no sample from {who} yet")
+            while not self.bus.leader_heard(st.t_ms, self.leader_lost_ms):
+                await asyncio.sleep(0.02)
         self._transition(State.READY)
         await self._mission_active.wait()
         if self._mission_over.is_set():
@@ -300,6 +339,7 @@ class Agent:
     async def _end(self, reason: str) -> None:
         fam = self.link.family
         if self.cfg.on_end == "land":
+            self.link.boot.expect_armed = False  # landing ends in a disarm
             self._transition(State.LANDING, reason)
             await self._require(self.link.command(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan,
                                                   math.nan), "land")
@@ -324,7 +364,12 @@ class Agent:
             await asyncio.sleep(0.1)
             silent = self.link.silent_for()
             if self.state == State.LINK_LOST:
-                if silent < 0.5:
+                if self.fc_reboot_reason is not None:
+                    if silent < 0.5:
+                        self._transition(State.FC_REBOOT, self.fc_reboot_reason)
+                    else:
+                        self._publish_status()
+                elif silent < 0.5 and self._restored_boot_judged():
                     self._transition(State.HOLDING, "flight controller link restored")
                     self._spawn(self._hold_request("link restored"))
                 else:
@@ -333,8 +378,30 @@ class Agent:
                 was = self.state.value
                 if self._sequence is not None:
                     self._sequence.cancel()
+                self._lost_evidence = (self.link.boot.heartbeats, self.link.boot.clock_messages)
                 self._transition(State.LINK_LOST, f"no message from the flight controller for {silent:.1f} s "
                                                   f"(was {was}); not commanding")
+
+    def _restored_boot_judged(self) -> bool:
+        """A restored link is trusted only once a heartbeat and a clock message of it passed the reboot detector."""
+        hb, clk = getattr(self, "_lost_evidence", (0, 0))
+        return self.link.boot.heartbeats > hb and self.link.boot.clock_messages > clk
+
+    # ---- flight controller reboot (called from the link's read path, before the new boot's state is used) -------
+    def _on_fc_reboot(self, reason: str) -> None:
+        text = f"flight controller rebooted: {reason}; not commanding the new boot"
+        if self.state in (State.CONNECTING, State.WAIT_HEALTH):
+            self.log.warning("uav %d: %s (before arming: nothing to undo)", self.cfg.uav_id, reason)
+            return
+        if self.state in (State.STOPPED, State.FAILED, State.FC_REBOOT) or self.fc_reboot_reason is not None:
+            return
+        self.fc_reboot_reason = text
+        self.link.boot.expect_armed = False
+        if self._sequence is not None:
+            self._sequence.cancel()
+        for t in list(self._side_tasks):  # a hold request on its way must not reach the new boot either
+            t.cancel()
+        self._transition(State.FC_REBOOT, text)
 
     # ---- the control tick --------------------------------------------------------------------------------------
     def _on_local_position(self, arrived: float) -> None:
@@ -385,7 +452,7 @@ class Agent:
                 return
             self.link.send_setpoint(sp)
             self._prestream_sent += 1
-        if z is not None and on_bus:
+        if z is not None and on_bus and self.fc_reboot_reason is None:  # a new boot's position misleads teammates
             self.bus.publish_obs(ObsSample(self.cfg.uav_id, self.role, self.seq, int(now), z.astype(np.float32), flags))
         self._publish_status()
 

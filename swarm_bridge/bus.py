@@ -1,9 +1,14 @@
 """The Zenoh bus of one agent: its own observation and status out, its teammates' freshest samples and the mission in.
 
 Keys: swarm/<swarm>/uav/<id>/obs (binary, see payload), swarm/<swarm>/uav/<id>/status (JSON), swarm/<swarm>/mission
-(JSON). Staleness is measured on the receiver's vehicle clock (time_boot_ms of its own flight controller) from the
-sample's arrival: that clock runs at the emulator's speed factor, so bounds mean the same at --speed 1 and 10, and it
-needs no clock shared between vehicles (each flight controller boots at its own time)."""
+(JSON). With a key directory (swarm_bridge.auth) every sample is signed on the way out and verified on the way in:
+sender, role, signature and counter; without one (insecure, tests of the payloads only) payloads travel bare.
+Staleness is measured on the receiver's vehicle clock (time_boot_ms of its own flight controller) from the
+sample's arrival: that clock runs at the emulator's speed, so bounds mean the same at --speed 1 and 10, and it
+needs no clock shared between vehicles (each flight controller boots at its own time).
+
+The Zenoh session comes from a JSON5 config file when one is given (endpoints, TLS / mutual TLS, access control:
+see docs/security.md), else from the built-in peer setup; endpoints given as flags override the file's."""
 
 from __future__ import annotations
 
@@ -12,26 +17,56 @@ import logging
 import threading
 from collections import Counter
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Iterable
 
 import zenoh
 
+from sim.contract import LEADER
+from swarm_bridge.auth import AuthError, BusAuth, Verifier
 from swarm_bridge.payload import (Mission, ObsSample, PayloadError, decode_mission, decode_obs, decode_status,
                                   encode_mission, encode_obs, encode_status)
 
 log = logging.getLogger("swarm_bridge.bus")
 SEQ_RESTART_WINDOW = 1000  # a seq this far below the last one is a restarted sender, not a late duplicate
+ROLE_CODES = {"leader": 0, "follower": 1}
+
+
+class BusConfigError(ValueError):
+    """A Zenoh configuration that cannot be used; the message names the file and what Zenoh said."""
 
 
 def zenoh_config(listen: Iterable[str] = (), connect: Iterable[str] = (), multicast: bool = False,
-                 mode: str = "peer") -> zenoh.Config:
-    """A Zenoh config with explicit endpoints; multicast scouting only when asked (tests and SITL stay on loopback)."""
+                 mode: str = "peer", config_file: str | Path | None = None) -> zenoh.Config:
+    """A Zenoh config: `config_file` (JSON5) when given, else the built-in peer setup with multicast scouting off
+    unless asked (tests and SITL stay on loopback). Endpoints given here override the file's."""
+    listen, connect = list(listen), list(connect)
+    if config_file is not None:
+        path = Path(config_file)
+        if not path.is_file():
+            raise BusConfigError(f"{path}: no such Zenoh config file")
+        try:
+            cfg = zenoh.Config.from_file(str(path))
+        except Exception as exc:  # zenoh raises its own error type with the parser's message
+            raise BusConfigError(f"{path}: not a usable Zenoh config: {str(exc).splitlines()[0]}") from None
+        if listen:
+            cfg.insert_json5("listen/endpoints", json.dumps(listen))
+        if connect:
+            cfg.insert_json5("connect/endpoints", json.dumps(connect))
+        return cfg
     cfg = zenoh.Config()
     cfg.insert_json5("mode", json.dumps(mode))
-    cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    cfg.insert_json5("listen/endpoints", json.dumps(listen))
+    cfg.insert_json5("connect/endpoints", json.dumps(connect))
     cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
     return cfg
+
+
+def open_session(cfg: zenoh.Config, what: str) -> zenoh.Session:
+    try:
+        return zenoh.open(cfg)
+    except Exception as exc:  # an endpoint taken, a certificate that does not load: one line, not a Rust trace
+        raise BusConfigError(f"{what}: Zenoh session did not open: {str(exc).splitlines()[0]}") from None
 
 
 def obs_key(swarm: str, uav_id: int | str) -> str:
@@ -67,28 +102,62 @@ class Teammate:
         return max(0.0, now_ms - self.arrived_ms)
 
 
+class DropCounter:
+    """Refused samples by reason, bumped from Zenoh's threads."""
+
+    def __init__(self) -> None:
+        self.dropped: Counter[str] = Counter()
+        self.received = 0
+        self._lock = threading.Lock()
+
+    def drop(self, reason: str) -> None:
+        with self._lock:
+            self.dropped[reason] += 1
+
+    def accept(self) -> None:
+        with self._lock:
+            self.received += 1
+
+    def snapshot(self) -> dict:
+        with self._lock:
+            return {"received": self.received, "dropped": dict(self.dropped)}
+
+
 class Bus:
-    """One agent's Zenoh session. Callbacks run on Zenoh's threads; they only decode and swap dict entries."""
+    """One agent's Zenoh session. Callbacks run on Zenoh's threads; they only verify, decode and swap dict entries."""
 
     def __init__(self, swarm: str, uav_id: int, obs_dim: int, vehicle_clock: Callable[[], float | None],
                  listen: Iterable[str] = (), connect: Iterable[str] = (), multicast: bool = False,
-                 on_mission: Callable[[Mission], None] | None = None):
+                 on_mission: Callable[[Mission], None] | None = None, auth: BusAuth | None = None,
+                 config_file: str | Path | None = None):
         self.swarm, self.uav_id, self.obs_dim = swarm, uav_id, obs_dim
         self.vehicle_clock = vehicle_clock
         self.listen, self.connect, self.multicast = list(listen), list(connect), multicast
+        self.config_file = config_file
         self.on_mission = on_mission
+        self.auth = auth
+        self.verifier: Verifier | None = auth.verifier(vehicle_clock) if auth is not None else None
         self.teammates: dict[int, Teammate] = {}
         self.mission: Mission | None = None
-        self.dropped: Counter[str] = Counter()
-        self.received = 0
-        self._lock = threading.Lock()  # counters are bumped from several Zenoh threads
+        self._counts = DropCounter()
         self.session: zenoh.Session | None = None
+        self._obs_key = obs_key(swarm, uav_id)
+        self._status_key = status_key(swarm, uav_id)
+
+    @property
+    def dropped(self) -> Counter[str]:
+        return self._counts.dropped
+
+    @property
+    def received(self) -> int:
+        return self._counts.received
 
     def open(self) -> "Bus":
-        self.session = zenoh.open(zenoh_config(self.listen, self.connect, self.multicast))
+        cfg = zenoh_config(self.listen, self.connect, self.multicast, config_file=self.config_file)
+        self.session = open_session(cfg, f"uav {self.uav_id}")
         s = self.session
-        self._pub_obs = s.declare_publisher(obs_key(self.swarm, self.uav_id))
-        self._pub_status = s.declare_publisher(status_key(self.swarm, self.uav_id))
+        self._pub_obs = s.declare_publisher(self._obs_key)
+        self._pub_status = s.declare_publisher(self._status_key)
         self._subs = [s.declare_subscriber(obs_key(self.swarm, "*"), self._on_obs),
                       s.declare_subscriber(mission_key(self.swarm), self._on_mission)]
         return self
@@ -103,49 +172,62 @@ class Bus:
             self.session = None
 
     # ---- out ---------------------------------------------------------------------------------------------------
+    def _seal(self, key: str, data: bytes) -> bytes:
+        return data if self.auth is None else self.auth.signer.seal(key, data)
+
     def publish_obs(self, sample: ObsSample) -> None:
-        self._pub_obs.put(encode_obs(sample))
+        self._pub_obs.put(self._seal(self._obs_key, encode_obs(sample)))
 
     def publish_status(self, status: dict) -> None:
-        self._pub_status.put(encode_status(status))
+        self._pub_status.put(self._seal(self._status_key, encode_status(status)))
 
     # ---- in ----------------------------------------------------------------------------------------------------
     def _drop(self, reason: str) -> None:
-        with self._lock:
-            self.dropped[reason] += 1
+        self._counts.drop(reason)
 
     def _on_obs(self, sample: zenoh.Sample) -> None:
-        sender = _uav_id_of(str(sample.key_expr))
+        key = str(sample.key_expr)
+        sender = _uav_id_of(key)
         if sender == self.uav_id:
             return
         try:
             if sender is None:
-                raise PayloadError("key", f"unexpected key {sample.key_expr}")
-            s = decode_obs(sample.payload.to_bytes(), self.obs_dim)
+                raise PayloadError("key", f"unexpected key {key}")
+            data = sample.payload.to_bytes()
+            member = None
+            if self.verifier is not None:
+                member, data = self.verifier.open(key, data, "obs", sender)
+            s = decode_obs(bytes(data), self.obs_dim)
             if s.uav_id != sender:
                 raise PayloadError("id_mismatch", f"payload id {s.uav_id} on the key of {sender}")
-        except PayloadError as exc:
+            if member is not None and s.role != ROLE_CODES[member.role]:
+                # only the roster's leader may speak as the leader (and a leader may not pose as a follower)
+                raise PayloadError("role", f"id {sender} is a {member.role} in the roster, its sample says role {s.role}")
+        except (PayloadError, AuthError) as exc:
             self._drop(exc.reason)
             log.debug("dropped obs: %s", exc)
             return
         prev = self.teammates.get(sender)
-        if prev is not None and prev.sample.seq - SEQ_RESTART_WINDOW < s.seq <= prev.sample.seq:
-            self._drop("out_of_order")
+        if self.verifier is None and prev is not None and prev.sample.seq - SEQ_RESTART_WINDOW < s.seq <= prev.sample.seq:
+            self._drop("out_of_order")  # unsigned only: signed samples are ordered by their counter
             return
         self.teammates[sender] = Teammate(s, self.vehicle_clock())  # one reference swap: readers see old or new
-        with self._lock:
-            self.received += 1
+        self._counts.accept()
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
         try:
-            m = decode_mission(sample.payload.to_bytes())
-        except PayloadError as exc:
+            data = sample.payload.to_bytes()
+            if self.verifier is not None:
+                _, data = self.verifier.open(str(sample.key_expr), data, "mission")
+            m = decode_mission(bytes(data))
+        except (PayloadError, AuthError) as exc:
             self._drop(exc.reason)
             return
-        if self.mission is not None and m.seq < self.mission.seq:
-            self._drop("mission_old")
+        if self.verifier is None and self.mission is not None and m.seq < self.mission.seq:
+            self._drop("mission_old")  # unsigned only: a signed mission is ordered by its counter
             return
         self.mission = m
+        self._counts.accept()
         if self.on_mission is not None:
             self.on_mission(m)
 
@@ -158,49 +240,75 @@ class Bus:
                 out.append(tm)
         return out
 
+    def leader_heard(self, now_ms: float | None, within_ms: float) -> bool:
+        """A leader sample arrived within `within_ms` of vehicle time (with a roster: from the roster's leader)."""
+        return bool(self.fresh(now_ms, within_ms, LEADER))
+
     def counters(self) -> dict:
-        with self._lock:
-            return {"received": self.received, "dropped": dict(self.dropped)}
+        return self._counts.snapshot()
 
 
 class GroundStation:
     """The launcher's (or a ground station's) side: publishes the mission, hears every agent's status.
 
-    One session can serve successive swarms (`use_swarm`), so a launcher keeps its hub endpoint for a whole run."""
+    One session can serve successive swarms (`use_swarm`), so a launcher keeps its hub endpoint for a whole run.
+    With `auth` (the ground station's own key) missions are signed and statuses verified against the roster."""
 
-    def __init__(self, swarm: str, listen: Iterable[str] = (), connect: Iterable[str] = (), multicast: bool = False):
-        self.session = zenoh.open(zenoh_config(listen, connect, multicast))
+    def __init__(self, swarm: str, listen: Iterable[str] = (), connect: Iterable[str] = (), multicast: bool = False,
+                 auth: BusAuth | None = None, config_file: str | Path | None = None):
+        self.session = open_session(zenoh_config(listen, connect, multicast, config_file=config_file), "ground station")
         self.status: dict[int, dict] = {}
-        self.dropped: Counter[str] = Counter()
+        self._counts = DropCounter()
         self._pub = self._sub = None
-        self.use_swarm(swarm)
+        self.auth: BusAuth | None = None
+        self.verifier: Verifier | None = None
+        self.use_swarm(swarm, auth)
 
-    def use_swarm(self, swarm: str) -> None:
-        """Talk to swarm `swarm` from now on (statuses heard so far are forgotten)."""
+    @property
+    def dropped(self) -> Counter[str]:
+        return self._counts.dropped
+
+    def use_swarm(self, swarm: str, auth: BusAuth | None = None) -> None:
+        """Talk to swarm `swarm` from now on, with `auth` (None: keep the current one); statuses heard so far are
+        forgotten."""
         if self._sub is not None:
             self._sub.undeclare()
             self._pub.undeclare()
         self.swarm = swarm
         self.status = {}
+        if auth is not None or self.auth is None:
+            self.auth = auth
+        self.verifier = self.auth.verifier() if self.auth is not None else None
         self._pub = self.session.declare_publisher(mission_key(swarm))
         self._sub = self.session.declare_subscriber(status_key(swarm, "*"), self._on_status)
 
     def _on_status(self, sample: zenoh.Sample) -> None:
-        uid = _uav_id_of(str(sample.key_expr))
+        key = str(sample.key_expr)
+        uid = _uav_id_of(key)
         try:
-            d = decode_status(sample.payload.to_bytes())
-        except PayloadError as exc:
-            self.dropped[exc.reason] += 1
+            data = sample.payload.to_bytes()
+            if self.verifier is not None:
+                _, data = self.verifier.open(key, data, "status", uid)
+            d = decode_status(bytes(data))
+        except (PayloadError, AuthError) as exc:
+            self._counts.drop(exc.reason)
             return
         if uid is not None:
             self.status[uid] = d
+            self._counts.accept()
 
     def publish(self, mission: Mission) -> None:
-        self._pub.put(encode_mission(mission))
+        data = encode_mission(mission)
+        if self.auth is not None:
+            data = self.auth.signer.seal(mission_key(self.swarm), data)
+        self._pub.put(data)
 
     def put_raw(self, key: str, data: bytes) -> None:
-        """Publish arbitrary bytes (tests use it to inject malformed payloads)."""
+        """Publish arbitrary bytes (tests use it to inject malformed or forged payloads)."""
         self.session.put(key, data)
+
+    def counters(self) -> dict:
+        return self._counts.snapshot()
 
     def close(self) -> None:
         if self.session is not None:

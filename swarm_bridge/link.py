@@ -1,9 +1,11 @@
 """The MAVLink link to one flight controller: transport, heartbeat out, telemetry in, commands with ACK and retry.
 
-pymavlink's mavutil does the transport (URLs as users write them: udpin:0.0.0.0:14540, udpout:HOST:PORT,
-tcp:HOST:PORT, serial:/dev/ttyUSB0:57600, and MAVSDK's udpin:// forms); its file descriptor is watched by the
-asyncio loop (add_reader), so a read never blocks the control loop and a state message is handled the moment
-it arrives."""
+URLs as users write them: udpin:0.0.0.0:14540, udpout:HOST:PORT, tcp:HOST:PORT, serial:/dev/ttyUSB0:57600, and
+MAVSDK's udpin:// forms. The link is pinned to one flight controller: UDP goes through swarm_bridge.transport
+(one peer address, never every past sender), and only the configured system/component (or that of the first
+autopilot heartbeat) is listened to. Every message of that flight controller passes the reboot detector
+(swarm_bridge.boot) before it updates the vehicle state. The socket's file descriptor is watched by the asyncio
+loop (add_reader), so a read never blocks the control loop and a state message is handled the moment it arrives."""
 
 from __future__ import annotations
 
@@ -19,9 +21,11 @@ os.environ["MAVLINK20"] = "1"  # MAVLink 2 framing (docs/mavlink.md); pymavlink 
 from pymavlink import mavutil  # noqa: E402
 
 from sim.emulator.signing import load_key  # noqa: E402  (one key-file format for the emulator and the agent)
+from swarm_bridge.boot import BootMonitor  # noqa: E402
 from swarm_bridge.modes import AutopilotFamily  # noqa: E402
 from swarm_bridge.setpoints import Setpoint  # noqa: E402
 from swarm_bridge.telemetry import VehicleState  # noqa: E402
+from swarm_bridge.transport import PinnedUdp, TransportCounters, install_signing, refresh_signing_clock  # noqa: E402
 
 mavlink = mavutil.mavlink
 AUTOPILOT_COMPONENT = 1
@@ -38,6 +42,14 @@ MAX_MESSAGES_PER_WAKE = 512  # a flood cannot starve the loop
 
 class LinkError(RuntimeError):
     """The link cannot do what was asked (bad URL, no heartbeat, a command refused); the message says what."""
+
+
+def parse_address(text: str, what: str = "address") -> tuple[str, int]:
+    """HOST:PORT -> (host, port), or LinkError naming what is wrong."""
+    host, _, port = text.strip().rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise LinkError(f"{what} {text!r}: expected HOST:PORT")
+    return host, int(port)
 
 
 def normalise_url(url: str) -> tuple[str, int | None]:
@@ -80,6 +92,7 @@ class LinkCounters:
     sent_setpoints: int = 0
     commands: int = 0
     command_retries: int = 0
+    reboots: int = 0
 
 
 class MavLink:
@@ -87,10 +100,16 @@ class MavLink:
 
     def __init__(self, url: str, target_system: int | None = None, source_system: int = 245,
                  source_component: int = ONBOARD_COMPONENT, signing: SigningConfig | None = None,
-                 heartbeat_period_s: float = 1.0):
+                 heartbeat_period_s: float = 1.0, target_component: int = AUTOPILOT_COMPONENT,
+                 peer: str | None = None):
+        """`peer` (HOST:PORT) pins a udpin link to that flight controller address from the start."""
         self.url = url
         self.device, self.baud = normalise_url(url)
+        self.peer = parse_address(peer, "flight controller address") if peer else None
+        if self.peer is not None and not self.device.startswith(("udpin:", "udp:")):
+            raise LinkError(f"a flight controller address only applies to udpin URLs, not {url!r}")
         self.target_system = target_system
+        self.target_component = target_component
         self.source_system, self.source_component = source_system, source_component
         self.signing = signing
         self.heartbeat_period_s = heartbeat_period_s
@@ -99,6 +118,9 @@ class MavLink:
         self.last_rx_wall = -math.inf  # monotonic time of the last message from the vehicle
         self.on_local_position: Callable[[float], None] | None = None  # called with the arrival perf_counter
         self.on_text: Callable[[int, str], None] | None = None
+        self.on_reboot: Callable[[str], None] | None = None  # called from the read path, before the state updates
+        self.boot = BootMonitor()
+        self.transport_counters = TransportCounters()
         self._acks: dict[int, asyncio.Future] = {}
         self._heartbeat_seen: asyncio.Event | None = None
         self._conn = None
@@ -110,14 +132,26 @@ class MavLink:
         self._loop = asyncio.get_running_loop()
         self._heartbeat_seen = asyncio.Event()
         kw = {"baud": self.baud} if self.baud else {}
+        scheme, _, rest = self.device.partition(":")
         try:
-            self._conn = mavutil.mavlink_connection(self.device, source_system=self.source_system,
-                                                    source_component=self.source_component, autoreconnect=True, **kw)
+            if scheme in ("udpin", "udpout", "udp"):
+                host, _, port = rest.rpartition(":")
+                self._conn = PinnedUdp("udpout" if scheme == "udpout" else "udpin", host, int(port), self.peer,
+                                       self.source_system, self.source_component, self._is_our_autopilot)
+                self.transport_counters = self._conn.counters
+            else:
+                self._conn = mavutil.mavlink_connection(self.device, source_system=self.source_system,
+                                                        source_component=self.source_component, autoreconnect=True,
+                                                        **kw)
         except OSError as exc:
             raise LinkError(f"cannot open {self.url}: {exc}") from exc
         if self.signing is not None:
-            allow = (lambda m, msg_id: True) if self.signing.allow_unsigned else None
-            self._conn.setup_signing(load_key(self.signing.key_file), sign_outgoing=True, allow_unsigned_callback=allow)
+            try:
+                key = load_key(self.signing.key_file)
+            except (OSError, ValueError) as exc:
+                self.close()
+                raise LinkError(f"signing key {self.signing.key_file}: {exc}") from None
+            install_signing(self._conn.mav, key, self.signing.allow_unsigned, self.transport_counters)
         fd = getattr(self._conn, "fd", None)
         if fd is None:
             raise LinkError(f"{self.url}: this transport has no file descriptor to watch")
@@ -149,6 +183,7 @@ class MavLink:
 
     def _send_heartbeat(self) -> None:
         if self._conn is not None:
+            refresh_signing_clock(self._conn.mav)
             self._conn.mav.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                                           mavlink.MAV_STATE_ACTIVE)
 
@@ -171,14 +206,18 @@ class MavLink:
             self.counters.bad_data += 1
             return
         src, comp = msg.get_srcSystem(), msg.get_srcComponent()
-        if self.target_system is None and kind == "HEARTBEAT" and comp == AUTOPILOT_COMPONENT \
-                and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+        if self.target_system is None and self._is_our_autopilot(msg):
             self.target_system = src  # the first autopilot we hear is the one we fly
-        if src != self.target_system or comp != AUTOPILOT_COMPONENT:
+        if src != self.target_system or comp != self.target_component:
             self.counters.foreign += 1
             return
         self.counters.received += 1
         self.last_rx_wall = time.monotonic()
+        reboot = self.boot.observe(kind, msg)
+        if reboot is not None:
+            self.counters.reboots += 1
+            if self.on_reboot is not None:
+                self.on_reboot(reboot)
         handler = HANDLERS.get(kind)
         if handler is not None:
             try:
@@ -199,6 +238,22 @@ class MavLink:
             self.state.texts.append((msg.severity, text))
             if self.on_text is not None:
                 self.on_text(msg.severity, text)
+
+    def _is_our_autopilot(self, msg) -> bool:
+        """An autopilot HEARTBEAT of the configured system/component (any system when none is configured)."""
+        return (msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == self.target_component
+                and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID
+                and (self.target_system is None or msg.get_srcSystem() == self.target_system))
+
+    @property
+    def pinned_address(self) -> tuple[str, int] | None:
+        """The flight controller's UDP address once pinned (None before, or on TCP / serial)."""
+        return getattr(self._conn, "peer", None)
+
+    def counter_dict(self) -> dict:
+        from dataclasses import asdict
+
+        return {**asdict(self.counters), **asdict(self.transport_counters)}
 
     async def wait_heartbeat(self, timeout_s: float) -> None:
         try:
@@ -225,7 +280,7 @@ class MavLink:
             self._acks[command] = fut
             self.counters.commands += 1
             self.counters.command_retries += attempt > 0
-            self._conn.mav.command_long_send(self.target_system, AUTOPILOT_COMPONENT, command, min(attempt, 255), *p)
+            self._conn.mav.command_long_send(self.target_system, self.target_component, command, min(attempt, 255), *p)
             try:
                 result = await asyncio.wait_for(fut, timeout_s)
             except asyncio.TimeoutError:
@@ -250,7 +305,7 @@ class MavLink:
             return
         t_ms = int(self.state.t_ms or 0) & 0xFFFFFFFF
         self._conn.mav.set_position_target_local_ned_send(
-            t_ms, self.target_system, AUTOPILOT_COMPONENT, sp.frame, sp.type_mask, 0.0, 0.0, 0.0,
+            t_ms, self.target_system, self.target_component, sp.frame, sp.type_mask, 0.0, 0.0, 0.0,
             sp.vn, sp.ve, sp.vd, sp.an, sp.ae, sp.ad, 0.0, sp.yaw_rate)
         self.counters.sent_setpoints += 1
 
