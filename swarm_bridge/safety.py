@@ -1,0 +1,293 @@
+"""The runtime separation filter: the smallest change to a vehicle's [u, omega] that keeps it clear of
+its teammates and of the obstacle it senses. numpy only; batched, so the simulator's evaluation runs
+for every vehicle of every episode the same code one onboard agent runs for itself.
+
+Method: a control-barrier-function QP in the two action variables, with the collision-cone barrier
+for acceleration-controlled unicycles of Tayal, Singh, Kolathaya and Bhatnagar ("Control Barrier
+Functions in Dynamic UAVs for Kinematic Obstacle Avoidance: A Collision Cone Approach", ACC 2024) and
+the reciprocal split of each pair's condition between its two vehicles of Wang, Ames and Egerstedt
+("Safety Barrier Certificates for Collisions-Free Multirobot Systems", IEEE T-RO 2017).
+
+For a neighbour at relative position p and relative velocity q (its minus ours) and a keep-out radius
+r, the barrier is h = p.q + |q| sqrt(|p|^2 - r^2): h >= 0 exactly when q points outside the cone of
+directions that would bring the two within r. Our acceleration a = u e + v omega n (e the heading, n
+its left normal) enters dh/dt linearly, so dh/dt >= -gamma h is a half-plane in (u, omega). Inside
+the radius the cone is undefined and the barrier becomes h = p.q (stop closing in). Only neighbours
+that could reach the radius within `horizon_s` constrain us, so far-off traffic never bends the path.
+
+Sharing a pair's load: a teammate runs this filter too, so we ask of ourselves only `share` (half) of
+the pair's condition and leave the rest to it; the two then swerve apart instead of both dodging the
+same way. A follower takes the whole of its condition against the leader (which still takes its
+half): the leader is slower to turn and is the mission, so a dodge is not left to it. A teammate
+not heard for `trust_age_s` may have lost its link or its filter, and an obstacle does not cooperate:
+their conditions are ours in full.
+
+The QP minimises the change in normalised action, |(du / u_max, domega / omega_max)|^2, subject to the
+half-planes and to what the airframe can do this step: |u| <= u_max, |omega| <= omega_max, and the
+speed floor and ceiling (at the floor braking is not available: these vehicles cannot stop). A 2-D
+QP has its optimum at the unconstrained point, on one constraint line or at the crossing of two, so
+it is solved exactly by checking those candidates, batched. With no neighbour in reach, or when the
+policy's action already meets every half-plane, the action is returned bit-equal.
+
+What it guarantees, and where it cannot: in continuous time, with every vehicle filtering and every QP
+feasible, h >= 0 holds once it holds, so no pair closes to within r. It cannot when the QP is
+infeasible: two vehicles already inside each other's turning circle on a collision course (at 30 m/s
+a follower turns on a 28.6 m radius, at the 10 m/s floor on 9.5 m), more neighbours closing in than
+the turn rate can dodge at once, or a neighbour that does not filter and steers at us. Then the filter
+flies the action that violates the half-planes least (the largest worst-case slack) and reports
+`feasible = False`; there is no guarantee. The 10 Hz hold and a teammate's sample age are covered by
+widening r (one step of relative motion, and the worst drift of an unseen unicycle over the sample's
+age), not by proof."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.contract import COLLISION_RADIUS, DT, FOLLOWER, FOLLOWER_LIMITS, LEADER, LEADER_LIMITS, SENSOR_RANGE, limit_arrays
+
+_TOL = 1e-9
+# An unseen teammate may do anything its role allows; we do not know its role, so take the widest.
+_WORST_U = max(LEADER_LIMITS.u_max, FOLLOWER_LIMITS.u_max)
+_WORST_OMEGA = max(LEADER_LIMITS.omega_max, FOLLOWER_LIMITS.omega_max)
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """Filter settings ([safety] in the agent TOML; `swarm-eval / swarm-sitl --safety on` use these)."""
+
+    d_safe: float = 5.0  # m, horizontal distance kept from every teammate
+    margin: float = 5.0  # m, kept beyond the obstacle collision radius
+    obstacle_radius: float = COLLISION_RADIUS  # m, what counts as hitting an obstacle (the world's rule)
+    gamma: float = 2.0  # 1/s, how fast a barrier may fall towards 0 (larger: later, harder swerves)
+    horizon_s: float = 4.0  # s, only neighbours that could reach the keep-out radius this soon constrain
+    max_age_s: float = 2.0  # s, older teammate samples are forgotten
+    share: float = 0.5  # our part of a teammate pair's condition (the teammate takes the rest)
+    trust_age_s: float = 0.3  # s, a teammate heard less recently may have lost its filter: we take it all
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first setting out of range."""
+        checks = {"d_safe": (0.5, 100.0), "margin": (0.0, 100.0), "obstacle_radius": (0.0, 500.0), "gamma": (0.01, 100.0),
+                  "horizon_s": (0.1, 60.0), "max_age_s": (0.0, 60.0), "share": (0.05, 1.0),
+                  "trust_age_s": (0.0, 60.0)}
+        for key, (lo, hi) in checks.items():
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
+                raise ValueError(f"safety.{key} must be a number in [{lo}, {hi}], got {v!r}")
+
+
+@dataclass
+class FilterResult:
+    """Filtered actions and what the filter did, per vehicle (arrays lead with the batch shape)."""
+
+    action: np.ndarray  # (..., 2) physical [u, omega]; bit-equal to the input where nothing intervened
+    intervened: np.ndarray  # (...,) bool, the action was changed
+    feasible: np.ndarray  # (...,) bool, every constraint could be met
+    neighbours: np.ndarray  # (...,) int, how many neighbours constrained the vehicle
+
+
+def velocity(state: np.ndarray) -> np.ndarray:
+    """World-frame velocity (..., 2) of states [x, y, v, psi]."""
+    return np.stack([state[..., 2] * np.cos(state[..., 3]), state[..., 2] * np.sin(state[..., 3])], axis=-1)
+
+
+def _barrier_rows(own: np.ndarray, other_pos: np.ndarray, other_vel: np.ndarray, radius: np.ndarray,
+                  share: np.ndarray, valid: np.ndarray, p: SafetyParams):
+    """Half-planes a . (u, omega) >= b, one per neighbour: own (N, 4), other_pos / other_vel (N, K, 2),
+    radius / share (N, K), valid (N, K). Returns a (N, K, 2), b (N, K), active (N, K); inactive
+    rows read 0 >= -1."""
+    psi, v = own[:, None, 3], own[:, None, 2]
+    e = np.stack([np.cos(psi), np.sin(psi)], axis=-1)  # (N, 1, 2)
+    n = np.stack([-np.sin(psi), np.cos(psi)], axis=-1)
+    pr = other_pos - own[:, None, :2]  # (N, K, 2) neighbour relative to us
+    q = other_vel - velocity(own)[:, None]
+    dist = np.hypot(pr[..., 0], pr[..., 1])
+    speed = np.hypot(q[..., 0], q[..., 1])
+    r = radius + speed * DT  # one step of relative motion: the 10 Hz hold
+    closing = np.maximum(0.0, -(pr * q).sum(-1) / np.maximum(dist, _TOL))
+    active = valid & (dist < r + closing * p.horizon_s + 1.0)
+
+    outside = dist > r + _TOL
+    root = np.sqrt(np.maximum(dist * dist - r * r, 0.0))
+    unit_q = q / np.maximum(speed, _TOL)[..., None]
+    h = (pr * q).sum(-1) + np.where(outside, speed * root, 0.0)  # cone outside, p.q inside
+    dh_dp = q + np.where(outside, speed / np.maximum(root, _TOL), 0.0)[..., None] * pr
+    dh_dq = pr + np.where(outside, root, 0.0)[..., None] * unit_q
+    c = (dh_dp * q).sum(-1) + p.gamma * h  # dh/dt with nobody accelerating, plus gamma h
+    # our acceleration enters dh/dt as -dh_dq . (u e + v omega n)
+    a = np.stack([-(dh_dq * e).sum(-1), -v * (dh_dq * n).sum(-1)], axis=-1)
+    b = -share * c
+    return np.where(active[..., None], a, 0.0), np.where(active, b, -1.0), active
+
+
+def _solve_qp(x0: np.ndarray, a: np.ndarray, b: np.ndarray, n_box: int):
+    """min |x - x0|^2 s.t. a . x >= b, batched: x0 (N, 2), a (N, C, 2), b (N, C); the last n_box
+    rows are the airframe's box, never given up. Returns (x, feasible)."""
+    N, C, _ = a.shape
+    norm = np.hypot(a[..., 0], a[..., 1])
+    live = norm > _TOL
+    an = np.where(live[..., None], a / np.maximum(norm, _TOL)[..., None], 0.0)
+    bn = np.where(live, b / np.maximum(norm, _TOL), np.minimum(b, 0.0))  # a dead row 0 >= b holds iff b <= 0
+    # candidates: x0, its projection onto each line, the crossing of each pair of lines
+    slack0 = (an * x0[:, None]).sum(-1) - bn
+    proj = np.where(live[..., None], x0[:, None] - np.minimum(slack0, 0.0)[..., None] * an, x0[:, None])
+    i, j = np.triu_indices(C, k=1)
+    a1, a2, b1, b2 = an[:, i], an[:, j], bn[:, i], bn[:, j]
+    det = a1[..., 0] * a2[..., 1] - a1[..., 1] * a2[..., 0]
+    ok = np.abs(det) > 1e-9
+    sd = np.where(ok, det, 1.0)
+    cross = np.stack([(b1 * a2[..., 1] - b2 * a1[..., 1]) / sd, (a1[..., 0] * b2 - a2[..., 0] * b1) / sd], axis=-1)
+    cross = np.where(ok[..., None], cross, x0[:, None])
+    cand = np.concatenate([x0[:, None], proj, cross], axis=1)  # (N, 1 + C + P, 2)
+    slack = np.einsum("nkd,ncd->nkc", cand, an) - bn[:, None]  # (N, candidates, C)
+    meets = (slack >= -1e-7).all(-1)
+    cost = ((cand - x0[:, None]) ** 2).sum(-1)
+    x = cand[np.arange(N), np.argmin(np.where(meets, cost, np.inf), axis=1)]
+    feasible = meets.any(axis=1)
+    if not feasible.all():
+        # nothing meets every barrier: inside the box, the candidate whose worst barrier slack is largest
+        in_box = (slack[..., C - n_box:] >= -1e-7).all(-1)
+        soft = slack[..., :C - n_box]
+        score = np.where(in_box, soft.min(-1) - 1e-6 * cost, -np.inf)
+        x = np.where(feasible[:, None], x, cand[np.arange(N), np.argmax(score, axis=1)])
+    return x, feasible
+
+
+def filter_actions(own: np.ndarray, action: np.ndarray, roles: np.ndarray,
+                   mates: np.ndarray, mate_age_s: np.ndarray, mate_valid: np.ndarray,
+                   obstacles: np.ndarray, obstacle_valid: np.ndarray, params: SafetyParams | None = None,
+                   mate_roles: np.ndarray | None = None) -> FilterResult:
+    """Filter N vehicles' physical actions [u, omega] (N, 2).
+
+    own (N, 4) [x, y, v, psi] of each vehicle; roles (N,) LEADER / FOLLOWER (their limits);
+    mates (N, K, 4) the teammates each hears, mate_age_s (N, K) how old each sample is (vehicle
+    time), mate_valid (N, K), mate_roles (N, K) (None: all followers); obstacles (N, M, 2)
+    centres each senses, obstacle_valid (N, M)."""
+    p = params or SafetyParams()
+    own = np.asarray(own, dtype=np.float64).reshape(-1, 4)
+    N = own.shape[0]
+    action = np.asarray(action, dtype=np.float64).reshape(N, 2)
+    roles = np.broadcast_to(np.asarray(roles), (N,))
+    v_min, v_max, u_max, om_max = limit_arrays(roles)
+    mates = np.asarray(mates, dtype=np.float64).reshape(N, -1, 4)
+    age = np.clip(np.asarray(mate_age_s, dtype=np.float64).reshape(N, -1), 0.0, None)
+    m_ok = np.asarray(mate_valid, dtype=bool).reshape(N, -1) & (age <= p.max_age_s)
+    obstacles = np.asarray(obstacles, dtype=np.float64).reshape(N, -1, 2)
+    o_ok = np.asarray(obstacle_valid, dtype=bool).reshape(N, -1)
+
+    # teammates extrapolated over their sample's age, r widened by the worst drift of a unicycle
+    # unseen that long: 0.5 (u_max + v omega_max) age^2
+    m_vel = velocity(mates)
+    m_pos = mates[..., :2] + m_vel * age[..., None]
+    drift = 0.5 * (_WORST_U + mates[..., 2] * _WORST_OMEGA) * age * age
+    share = np.where(age <= p.trust_age_s, p.share, 1.0)
+    if mate_roles is not None:
+        follower_vs_leader = (roles == FOLLOWER)[:, None] & (np.asarray(mate_roles).reshape(N, -1) == LEADER)
+        share = np.where(follower_vs_leader, 1.0, share)
+    rows = [_barrier_rows(own, m_pos, m_vel, p.d_safe + drift, share, m_ok, p)]
+    if obstacles.shape[1]:
+        rows.append(_barrier_rows(own, obstacles, np.zeros_like(obstacles), np.full(o_ok.shape, p.obstacle_radius + p.margin),
+                                  np.ones(o_ok.shape), o_ok, p))
+    a = np.concatenate([r[0] for r in rows], axis=1)
+    b = np.concatenate([r[1] for r in rows], axis=1)
+    n_active = np.concatenate([r[2] for r in rows], axis=1).sum(-1)
+
+    # in normalised action x = (u / u_max, omega / omega_max)
+    a = a * np.stack([u_max, om_max], axis=-1)[:, None]
+    x0 = np.clip(np.stack([action[:, 0] / u_max, action[:, 1] / om_max], axis=-1), -1.0, 1.0)
+    # what the airframe can do this step: the speed floor and ceiling bound u too
+    u_lo = np.maximum(-1.0, (v_min - own[:, 2]) / (DT * u_max))
+    u_hi = np.minimum(1.0, (v_max - own[:, 2]) / (DT * u_max))
+    u_lo = np.minimum(u_lo, u_hi)
+    box_a = np.broadcast_to(np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]), (N, 4, 2))
+    box_b = np.stack([u_lo, -u_hi, np.full(N, -1.0), np.full(N, -1.0)], axis=-1)
+    # a u past the floor or ceiling is flown as the floor or ceiling: test the action as flown
+    x_flown = np.stack([np.clip(x0[:, 0], u_lo, u_hi), x0[:, 1]], axis=-1)
+
+    out = action.copy()
+    intervened = np.zeros(N, bool)
+    feasible = np.ones(N, bool)
+    idx = np.flatnonzero(n_active > 0)
+    if idx.size:
+        meets = ((a[idx] * x_flown[idx, None]).sum(-1) >= b[idx] - 1e-9).all(-1)
+        idx = idx[~meets]  # the policy's own action keeps every barrier: it flies, bit-equal
+    if idx.size:
+        x, ok = _solve_qp(x_flown[idx], np.concatenate([a[idx], box_a[idx]], axis=1),
+                          np.concatenate([b[idx], box_b[idx]], axis=1), 4)
+        out[idx, 0] = x[:, 0] * u_max[idx]
+        out[idx, 1] = x[:, 1] * om_max[idx]
+        intervened[idx] = True
+        feasible[idx] = ok
+    return FilterResult(out, intervened, feasible, n_active)
+
+
+def filter_swarm(leader: np.ndarray, followers: np.ndarray, follower_mask: np.ndarray, actions: np.ndarray,
+                 obstacles: np.ndarray, obstacle_mask: np.ndarray, params: SafetyParams | None = None) -> FilterResult:
+    """Every vehicle of E episodes filters its own action, as each agent does onboard: leader (E, 4),
+    followers (E, F, 4), follower_mask (E, F), physical actions (E, 1 + F, 2) (slot 0 the leader),
+    obstacles (E, O, 2), obstacle_mask (E, O). Each hears every active teammate at age 0 and
+    senses its nearest obstacle within SENSOR_RANGE (what OBSTACLE_DISTANCE gives the agent).
+    Returns a FilterResult shaped (E, 1 + F, ...); padded followers keep their action."""
+    E, F = followers.shape[:2]
+    V = 1 + F
+    both = np.concatenate([leader[:, None], followers], axis=1)  # (E, V, 4)
+    alive = np.concatenate([np.ones((E, 1), bool), np.asarray(follower_mask, bool)], axis=1)
+    others = np.array([[j for j in range(V) if j != i] for i in range(V)], dtype=np.int64).reshape(V, V - 1)
+    mates = both[:, others]  # (E, V, V - 1, 4)
+    mate_ok = alive[:, others] & alive[:, :, None]
+    obstacles = np.asarray(obstacles, dtype=np.float64)
+    d = np.hypot(obstacles[:, None, :, 0] - both[..., None, 0], obstacles[:, None, :, 1] - both[..., None, 1])
+    d = np.where(np.asarray(obstacle_mask, bool)[:, None], d, np.inf)  # (E, V, O)
+    if d.shape[-1]:
+        k = np.argmin(d, axis=-1)
+        nearest = np.take_along_axis(np.broadcast_to(obstacles[:, None], (E, V) + obstacles.shape[1:]), k[..., None, None], axis=2)
+        seen = np.take_along_axis(d, k[..., None], axis=-1)[..., 0] < SENSOR_RANGE
+    else:
+        nearest, seen = np.zeros((E, V, 1, 2)), np.zeros((E, V), bool)
+    roles = np.broadcast_to(np.array([LEADER] + [FOLLOWER] * F), (E, V))
+    actions = np.asarray(actions, dtype=np.float64)
+    res = filter_actions(both.reshape(E * V, 4), actions.reshape(E * V, 2), roles.reshape(-1),
+                         mates.reshape(E * V, V - 1, 4), np.zeros((E * V, V - 1)), mate_ok.reshape(E * V, V - 1),
+                         nearest.reshape(E * V, 1, 2), (seen & alive).reshape(E * V, 1), params,
+                         mate_roles=roles[:, others].reshape(E * V, V - 1))
+    keep = alive.reshape(-1)
+    action = np.where(keep[:, None], res.action, actions.reshape(E * V, 2))
+    return FilterResult(action.reshape(E, V, 2), (res.intervened & keep).reshape(E, V), (res.feasible | ~keep).reshape(E, V),
+                        np.where(keep, res.neighbours, 0).reshape(E, V))
+
+
+@dataclass
+class InterventionStats:
+    """Running counts of one filter's work: ticks, interventions, infeasible ticks, change sizes."""
+
+    ticks: int = 0
+    interventions: int = 0
+    infeasible: int = 0
+    sum_du: float = 0.0
+    sum_domega: float = 0.0
+    max_du: float = 0.0
+    max_domega: float = 0.0
+
+    def add(self, before: np.ndarray, result: FilterResult, counted: np.ndarray | None = None) -> None:
+        """Count one tick of `result` (any batch shape); `counted` (same shape, bool) limits it to live vehicles."""
+        hit = result.intervened.reshape(-1)
+        live = np.ones(hit.shape, bool) if counted is None else np.asarray(counted, bool).reshape(-1)
+        self.ticks += int(live.sum())
+        hit = hit & live
+        if hit.any():
+            d = np.abs(result.action.reshape(-1, 2)[hit] - np.asarray(before, dtype=np.float64).reshape(-1, 2)[hit])
+            self.interventions += int(hit.sum())
+            self.sum_du += float(d[:, 0].sum())
+            self.sum_domega += float(d[:, 1].sum())
+            self.max_du = max(self.max_du, float(d[:, 0].max()))
+            self.max_domega = max(self.max_domega, float(d[:, 1].max()))
+        self.infeasible += int((~result.feasible.reshape(-1) & live).sum())
+
+    def summary(self) -> dict[str, float | int]:
+        n = max(self.interventions, 1)
+        return {"ticks": self.ticks, "interventions": self.interventions,
+                "intervention_rate": self.interventions / self.ticks if self.ticks else 0.0,
+                "infeasible": self.infeasible, "mean_du": self.sum_du / n, "mean_domega": self.sum_domega / n,
+                "max_du": self.max_du, "max_domega": self.max_domega}

@@ -1,0 +1,180 @@
+"""The separation filter against adversarial "policies" flown in the world's own kinematics: head-on
+pairs, five followers sent to one point, followers sent straight at the leader, a teammate whose
+samples go stale mid-approach, an obstacle dead ahead; and bit-equal actions when nobody is in reach."""
+
+import numpy as np
+import pytest
+
+from sim.contract import (
+    FOLLOWER, FOLLOWER_LIMITS, LEADER, LEADER_LIMITS, scale_action, step_dynamics, unscale_action, wrap_angle,
+)
+from sim.env import BatchedSwarmEnv
+from sim.events import closest_approach
+from swarm_bridge.safety import InterventionStats, SafetyParams, filter_actions, filter_swarm
+
+D_SAFE = SafetyParams().d_safe
+CORNERS = [[465.0, 201.0], [465.0, 399.0], [234.0, 399.0]]  # obstacles parked in the region's corners
+
+
+def scene(world, vehicles):
+    """One episode of `world`, no noise, static obstacles in the corners, vehicle collisions not
+    ending it (so the closest approach over the whole flight is measured), vehicles placed."""
+    env = BatchedSwarmEnv(world, 1, autoreset=False, noise_std=0.0, obstacle_motion="static",
+                          vehicle_collision_radius=0.0, separation_radius=0.0)
+    env.reset(seed=0)
+    env.obstacles[0] = np.array(CORNERS)[:env.obstacles.shape[1]]
+    env.leader[0] = vehicles[0]
+    env.follower_mask[0] = False
+    for k, v in enumerate(vehicles[1:]):
+        env.followers[0, k] = v
+        env.follower_mask[0, k] = True
+    return env
+
+
+def fly(env, policy, steps, safety=True):
+    """Fly `policy(env) -> physical actions (1, 1 + F, 2)` through the filter; returns
+    (closest approach of any pair over the flight, intervention stats)."""
+    stats = InterventionStats()
+    for _ in range(steps):
+        act = policy(env)
+        if safety:
+            res = filter_swarm(env.leader, env.followers, env.follower_mask, act, env.obstacles, env.obstacle_mask)
+            stats.add(act, res, np.concatenate([[[True]], env.follower_mask], axis=1))
+            act = res.action
+        r = env.step(unscale_action(act, env.roles))
+        if r.info["done"][0]:
+            break
+    return float(env._acc["min_separation"][0]), stats
+
+
+def pursue(state, target, lim):
+    """Full acceleration, turning as hard as allowed towards `target`: a policy that wants a collision."""
+    err = wrap_angle(np.arctan2(target[1] - state[1], target[0] - state[0]) - state[3])
+    return [lim.u_max, float(np.clip(3.0 * err, -lim.omega_max, lim.omega_max))]
+
+
+def actions(env, rows):
+    out = np.zeros((1, 1 + env.max_followers, 2))
+    out[0, :len(rows)] = rows
+    return out
+
+
+@pytest.mark.parametrize("start", [
+    [[300.0, 300.0, 15.0, 0.0], [420.0, 300.0, 25.0, np.pi]],  # 120 m apart, closing at 40 m/s
+    [[300.0, 300.0, 20.0, 0.0], [330.0, 302.0, 30.0, np.pi]],  # 30 m apart, closing at 50 m/s
+])
+def test_head_on_pair_keeps_d_safe(start):
+    straight = lambda e: actions(e, [[0.0, 0.0], [0.0, 0.0]])  # noqa: E731
+    unfiltered, _ = fly(scene("world1", start), straight, 120, safety=False)
+    assert unfiltered < 3.0  # the scenario is a collision without the filter
+    sep, stats = fly(scene("world1", start), straight, 120)
+    assert sep >= D_SAFE and stats.interventions > 0
+
+
+def test_five_followers_sent_to_one_point_keep_d_safe():
+    point = np.array([300.0, 300.0])
+    ang = np.linspace(0.0, 2 * np.pi, 6)[:5]
+    start = [[150.0, 150.0, 12.0, 0.5]] + [[300 + 80 * np.cos(a), 300 + 80 * np.sin(a), 20.0, a + np.pi] for a in ang]
+    policy = lambda e: actions(e, [[0.0, 0.0]] + [pursue(e.followers[0, k], point, FOLLOWER_LIMITS) for k in range(5)])  # noqa: E731
+    unfiltered, _ = fly(scene("world5", start), policy, 300, safety=False)
+    assert unfiltered < 1.0
+    sep, stats = fly(scene("world5", start), policy, 300)
+    assert sep >= D_SAFE
+    assert stats.summary()["intervention_rate"] > 0.05  # it had to work for it
+
+
+def test_followers_sent_straight_at_the_leader_keep_d_safe():
+    start = [[200.0, 300.0, 12.0, 0.0], [100.0, 250.0, 25.0, 0.3], [350.0, 350.0, 20.0, np.pi]]
+    policy = lambda e: actions(e, [[0.0, 0.0]] + [pursue(e.followers[0, k], e.leader[0, :2], FOLLOWER_LIMITS) for k in range(2)])  # noqa: E731
+    unfiltered, _ = fly(scene("world2", start), policy, 300, safety=False)
+    assert unfiltered < 1.0
+    sep, _ = fly(scene("world2", start), policy, 300)
+    assert sep >= D_SAFE
+
+
+def test_a_teammate_whose_samples_go_stale_mid_approach_is_still_avoided():
+    """B crosses A's path on a collision course (both would reach (360, 300) after 4 s) and stops
+    being heard 80 m out; A, filtering on B's last sample (older every tick), must still keep
+    d_safe. B does not filter at all: A takes the whole pair."""
+    a = np.array([300.0, 300.0, 15.0, 0.0])
+    b = np.array([360.0, 380.0, 20.0, -np.pi / 2])
+    last_b, heard_at = b.copy(), 0
+    closest = np.inf
+    roles_a = np.array([LEADER])
+    for t in range(150):
+        if np.hypot(*(b[:2] - a[:2])) > 80.0:
+            last_b, heard_at = b.copy(), t
+        age = (t - heard_at) * 0.1
+        res = filter_actions(a[None], np.zeros((1, 2)), roles_a, last_b[None, None], np.array([[age]]), np.ones((1, 1), bool),
+                             np.zeros((1, 0, 2)), np.zeros((1, 0), bool))
+        a_new = step_dynamics(a, res.action[0], LEADER)
+        b_new = step_dynamics(b, np.zeros(2), FOLLOWER)
+        closest = min(closest, float(closest_approach(a[:2], a_new[:2], b[:2], b_new[:2])))
+        a, b = a_new, b_new
+    assert heard_at < 149  # B did go silent during the approach
+    assert closest >= D_SAFE
+
+
+def test_obstacle_dead_ahead_is_avoided_with_its_margin():
+    env = scene("world2", [[233.0, 300.0, 20.0, 0.0], [100.0, 100.0, 10.0, 0.0]])
+    env.obstacles[0, 0] = [350.0, 300.0]  # on the leader's line
+    assert env.obstacle_mask[0, 0]
+    p = SafetyParams()
+    closest = np.inf
+    for _ in range(100):
+        act = actions(env, [[0.0, 0.0], [0.0, 0.0]])
+        act = filter_swarm(env.leader, env.followers, env.follower_mask, act, env.obstacles, env.obstacle_mask).action
+        env.step(unscale_action(act, env.roles))
+        closest = min(closest, float(np.hypot(*(env.leader[0, :2] - env.obstacles[0, 0]))))
+    assert closest >= p.obstacle_radius  # no collision; the margin is what it aims for
+    assert closest >= p.obstacle_radius + 0.5 * p.margin
+
+
+def test_actions_are_bit_equal_when_nobody_is_in_reach():
+    rng = np.random.default_rng(0)
+    E, F = 64, 5
+    leader = np.column_stack([rng.uniform(0, 700, E), rng.uniform(0, 600, E), rng.uniform(10, 20, E), rng.uniform(-3, 3, E)])
+    # followers 300+ m from the leader and from each other: nothing can come within reach in 4 s
+    followers = np.zeros((E, F, 4))
+    followers[..., 0] = leader[:, None, 0] + 400.0 * np.arange(1, F + 1)
+    followers[..., 1] = leader[:, None, 1] + 300.0
+    followers[..., 2], followers[..., 3] = 15.0, rng.uniform(-3, 3, (E, F))
+    act = scale_action(rng.uniform(-1, 1, (E, 1 + F, 2)), np.array([LEADER] + [FOLLOWER] * F))
+    res = filter_swarm(leader, followers, np.ones((E, F), bool), act, np.zeros((E, 0, 2)), np.zeros((E, 0), bool))
+    assert not res.intervened.any() and np.array_equal(res.action, act)
+    assert res.action.tobytes() == act.tobytes()
+
+
+def test_a_safe_action_inside_reach_is_left_bit_equal():
+    """A teammate 5.5 m to our left on a parallel course is in reach; turning right, away from it, is safe."""
+    own = np.array([[300.0, 300.0, 15.0, 0.0]])
+    mate = np.array([[[300.0, 305.5, 15.0, 0.0]]])  # 5.5 m to our left, same velocity
+    act = np.array([[0.7, -0.1]])
+    res = filter_actions(own, act, np.array([LEADER]), mate, np.zeros((1, 1)), np.ones((1, 1), bool),
+                         np.zeros((1, 0, 2)), np.zeros((1, 0), bool))
+    assert res.neighbours[0] == 1 and not res.intervened[0] and res.action.tobytes() == act.tobytes()
+
+
+def test_filtered_actions_stay_within_the_airframe_limits():
+    rng = np.random.default_rng(1)
+    N = 200
+    own = np.column_stack([np.full(N, 300.0), np.full(N, 300.0), rng.uniform(10, 30, N), rng.uniform(-3, 3, N)])
+    mates = own[:, None].copy()
+    mates[:, 0, :2] += rng.uniform(-15, 15, (N, 2))
+    mates[:, 0, 3] = rng.uniform(-3, 3, N)
+    act = scale_action(rng.uniform(-1, 1, (N, 2)), FOLLOWER)
+    res = filter_actions(own, act, np.full(N, FOLLOWER), mates, np.zeros((N, 1)), np.ones((N, 1), bool),
+                         np.zeros((N, 0, 2)), np.zeros((N, 0), bool))
+    assert res.intervened.any()
+    assert (np.abs(res.action[:, 0]) <= FOLLOWER_LIMITS.u_max + 1e-9).all()
+    assert (np.abs(res.action[:, 1]) <= FOLLOWER_LIMITS.omega_max + 1e-9).all()
+    assert np.isfinite(res.action).all()
+
+
+def test_settings_are_validated():
+    with pytest.raises(ValueError, match="safety.d_safe"):
+        SafetyParams(d_safe=-1.0).validate()
+    with pytest.raises(ValueError, match="safety.share"):
+        SafetyParams(share=0.0).validate()
+    SafetyParams().validate()
+    assert LEADER_LIMITS.v_min == 10.0  # the floor the docstring's turning radii are computed at
