@@ -1,7 +1,10 @@
 """`swarm-agent`: one vehicle's onboard agent from the command line.
 
     swarm-agent --id 1 --role leader --connect udpin:0.0.0.0:14540 --policy policies/pretrained/acmasac \
-                --swarm alpha --zenoh-listen tcp/127.0.0.1:7447 --zenoh-connect tcp/127.0.0.1:7448
+                --keys keys/alpha --zenoh-listen tcp/127.0.0.1:7447 --zenoh-connect tcp/127.0.0.1:7448
+
+Bus samples are signed with this vehicle's key from --keys (a swarm-keys directory) and teammates' are verified
+against its roster; --insecure-bus flies without (tests and benchmarks of the unsigned path only).
 
 Runs until SIGINT / SIGTERM (asking for hold first if it was flying), then exits 0; a start-up error exits 2 with a
 message that says what is wrong."""
@@ -16,7 +19,9 @@ import sys
 
 from sim.policy_manifest import ManifestError
 from swarm_bridge.agent import Agent, AgentConfig
+from swarm_bridge.bus import BusConfigError
 from swarm_bridge.config import ConfigError, load_agent_config
+from swarm_bridge.keys import KeyDirError, load_roster
 from swarm_bridge.link import LinkError
 
 
@@ -27,7 +32,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", required=True, help="MAVLink URL: udpin:0.0.0.0:14540, udpout:HOST:PORT, tcp:HOST:PORT, "
                                                     "serial:/dev/ttyUSB0:57600")
     p.add_argument("--policy", required=True, help="exported policy folder (manifest.json, leader.onnx, follower.onnx)")
-    p.add_argument("--swarm", default=None, help="swarm name: the Zenoh key prefix swarm/<name>/ (default 'default')")
+    p.add_argument("--swarm", default=None, help="swarm name: the Zenoh key prefix swarm/<name>/ (default: the "
+                                                  "roster's, or 'default' with --insecure-bus)")
+    p.add_argument("--keys", default=None, metavar="DIR", help="swarm key directory (swarm-keys): roster.json and "
+                                                              "this vehicle's uav<ID>.key")
+    p.add_argument("--insecure-bus", action="store_true", help="no --keys: publish unsigned, accept unsigned (unsafe)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="Zenoh JSON5 config (TLS, mutual TLS, "
+                                                                         "access control) instead of the built-in peers")
     p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT", help="e.g. tcp/127.0.0.1:7447")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--zenoh-multicast", action="store_true", help="enable Zenoh multicast scouting (off by default)")
@@ -41,6 +52,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--leader-lost-s", type=float, default=None, help="follower holds without its leader this long")
     p.add_argument("--link-timeout-s", type=float, default=None, help="flight controller silent this long (wall): link lost")
     p.add_argument("--sysid", type=int, default=None, help="MAVLink system id to fly (default: the first autopilot heard)")
+    p.add_argument("--compid", type=int, default=1, help="MAVLink component id of the autopilot (default 1)")
+    p.add_argument("--fc-address", default=None, metavar="HOST:PORT",
+                   help="udpin: the flight controller's address; datagrams from any other are dropped "
+                        "(default: the address of the first autopilot heartbeat)")
     p.add_argument("--swarm-size", type=int, default=None, help="vehicles in the swarm (checked against the policy)")
     p.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file (32 bytes, 64 hex or a passphrase)")
     p.add_argument("--allow-unsigned", action="store_true", help="with --signing-key, accept unsigned frames")
@@ -51,12 +66,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from_args(a: argparse.Namespace) -> AgentConfig:
     kw = load_agent_config(a.config) if a.config else {}
-    flags = {"swarm": a.swarm, "rate_hz": a.rate_hz, "setpoint": a.setpoint, "altitude": a.altitude, "on_end": a.on_end,
+    swarm = a.swarm
+    if a.keys and swarm is None and "swarm" not in kw:
+        swarm = load_roster(a.keys).swarm
+    flags = {"swarm": swarm, "rate_hz": a.rate_hz, "setpoint": a.setpoint, "altitude": a.altitude, "on_end": a.on_end,
              "stale_s": a.stale_s, "leader_lost_s": a.leader_lost_s, "link_timeout_s": a.link_timeout_s}
     kw.update({k: v for k, v in flags.items() if v is not None})
     return AgentConfig(uav_id=a.id, role=a.role, connect=a.connect, policy=a.policy, zenoh_listen=a.zenoh_listen,
                        zenoh_connect=a.zenoh_connect, zenoh_multicast=a.zenoh_multicast, target_system=a.sysid,
-                       signing_key=a.signing_key, allow_unsigned=a.allow_unsigned, swarm_size=a.swarm_size, **kw)
+                       signing_key=a.signing_key, allow_unsigned=a.allow_unsigned, swarm_size=a.swarm_size,
+                       keys=a.keys, zenoh_config=a.zenoh_config, target_component=a.compid, fc_address=a.fc_address,
+                       **kw)
 
 
 async def _serve(agent: Agent) -> None:
@@ -73,13 +93,23 @@ def main(argv: list[str] | None = None) -> int:
     if args.allow_unsigned and not args.signing_key:
         print("swarm-agent: --allow-unsigned needs --signing-key", file=sys.stderr)
         return 2
+    if not args.keys and not args.insecure_bus:
+        print("swarm-agent: no --keys DIR: bus samples must be signed (make a key directory with swarm-keys), "
+              "or pass --insecure-bus to fly without", file=sys.stderr)
+        return 2
+    if args.keys and args.insecure_bus:
+        print("swarm-agent: --keys and --insecure-bus contradict each other", file=sys.stderr)
+        return 2
     try:
         agent = Agent(config_from_args(args))
-    except (ConfigError, ManifestError, LinkError, ValueError, OSError) as exc:
+    except (ConfigError, ManifestError, LinkError, KeyDirError, BusConfigError, ValueError, OSError) as exc:
         print(f"swarm-agent: {exc}", file=sys.stderr)
         return 2
     try:
         asyncio.run(_serve(agent))
+    except BusConfigError as exc:  # a config file Zenoh refuses, a certificate that does not load
+        print(f"swarm-agent: {exc}", file=sys.stderr)
+        return 2
     except Exception as exc:  # e.g. a Zenoh endpoint already taken
         print(f"swarm-agent: {exc}", file=sys.stderr)
         return 1

@@ -4,11 +4,15 @@
 
 Per episode (one emulator process per episode, spawned from the episode seed swarm-eval flies for the same
 --seed, so both evaluate the very same episodes): start the emulator, one swarm-agent process per vehicle (Zenoh
-peers on 127.0.0.1 TCP, multicast scouting off, connected through the launcher's hub session), wait until every
-agent is READY, publish the mission, follow the emulator's ground-truth log to the episode's end (or a timeout),
+peers on 127.0.0.1 TCP, multicast scouting off, connected through the launcher's hub session; TLS when
+--zenoh-config sets certificates), wait until every agent is READY (a follower only once it heard its leader; the
+wait reports who has not), publish the mission, follow the emulator's ground-truth log to the episode's end (or a timeout),
 end the mission (agents hold), stop every child, score the log with sim.metrics.score_trajectory and draw it.
 Writes OUT/summary.json (swarm-eval's keys via sim.metrics.summarize, plus per-episode records) and
-OUT/episodes/NNN_seed*/trajectory.png; exits 0 when every episode ran, 1 when one could not, 130 on Ctrl-C, with
+OUT/episodes/NNN_seed*/trajectory.png. Every bus sample is signed: with --keys DIR every episode flies as that roster's
+swarm, otherwise each episode gets a key directory of its own, made in a private temporary folder and removed with
+it (so no episode's samples verify in another). The policy folder is checked whole (manifest digest, files, graphs)
+before anything starts. Exits 0 when every episode ran, 1 when one could not, 130 on Ctrl-C, with
 no child process left and no port left bound in every case."""
 
 from __future__ import annotations
@@ -20,22 +24,50 @@ import select
 import signal
 import socket
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from sim.metrics import EpisodeRecord, summarize
-from sim.policy_manifest import ManifestError, load_manifest
+from sim.policy_manifest import ManifestError
+from sim.policy_runtime import OnnxSwarmPolicy
 from sim.seeds import eval_episode_seeds
 from sim.worlds import ConfigError, load_world
-from swarm_bridge.bus import GroundStation
+from swarm_bridge.auth import BusAuth
+from swarm_bridge.bus import BusConfigError, GroundStation, zenoh_config
+from swarm_bridge.keys import GROUND_ID, KeyDirError, Roster, load_roster, make_key_dir
 from swarm_bridge.payload import Mission
 from swarm_bridge.procs import Child, ChildGroup
 from swarm_bridge.truthlog import TruthLog
 
 PY = sys.executable
 MISSION_REPEAT_S = 0.5  # wall: the mission is re-published so a late subscriber still hears it
+
+
+READY_REPORT_S = 10.0  # wall: how often a slow start says who it is waiting for
+
+
+def waiting_for(statuses: dict[int, dict], ids: list[int]) -> str:
+    """Who is not READY yet, and why: 'uav 3 wait_leader (no sample from leader 1 yet), uav 4 no status yet'."""
+    out = []
+    for i in ids:
+        s = statuses.get(i)
+        if s is None:
+            out.append(f"uav {i} no status yet")
+        elif s.get("state") != "ready":
+            heard = "" if s.get("leader_heard") in (None, True) else ", has not heard its leader"
+            out.append(f"uav {i} {s.get('state')}{f' ({r})' if (r := s.get('reason')) else ''}{heard}")
+    return ", ".join(out) or "nobody"
+
+
+def link_protocol(config_file: Path | None) -> str:
+    """'tls' when the Zenoh config gives this side a listening certificate, else 'tcp'."""
+    if config_file is None:
+        return "tcp"
+    cert = json.loads(zenoh_config(config_file=config_file).get_json("transport/link/tls/listen_certificate"))
+    return "tls" if cert else "tcp"
 
 
 class EpisodeError(RuntimeError):
@@ -68,6 +100,8 @@ class SitlOptions:
     plots: bool = True
     quiet: bool = False
     start: str = "spawn"  # "spawn": flying start at the spawn state, as the simulator; "hover": from take-off hover
+    keys: Path | None = None  # a swarm-keys directory; None: a fresh one per episode
+    zenoh_config: Path | None = None  # Zenoh JSON5 config for the hub and every agent (TLS, access control)
 
 
 @dataclass
@@ -96,15 +130,26 @@ class SitlRun:
     def __init__(self, opts: SitlOptions):
         self.o = opts
         self.world = load_world(opts.world)
-        self.manifest = load_manifest(opts.policy)
+        self.manifest = OnnxSwarmPolicy(opts.policy).manifest  # the whole folder: digest, files and graphs
         if self.world.followers > self.manifest.max_followers:
             raise ManifestError(f"{opts.policy}: the policy takes at most {self.manifest.max_followers} followers, "
                                 f"{self.world.name} has {self.world.followers}")
         self.children = ChildGroup()
         self.ports: dict[str, list[int]] = {"zenoh_tcp": [], "mavlink_udp": []}
-        self.hub = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.proto = link_protocol(opts.zenoh_config)
+        self.hub = f"{self.proto}/127.0.0.1:{free_tcp_port()}"
         self.ports["zenoh_tcp"].append(int(self.hub.rsplit(":", 1)[1]))
         self.gs: GroundStation | None = None
+        self.roster: Roster | None = None
+        if opts.keys is not None:
+            self.roster = load_roster(opts.keys)
+            n = 1 + self.world.followers
+            missing = [i for i in range(1, n + 1) if i not in self.roster.members]
+            if missing:
+                raise KeyDirError(f"{opts.keys}: the roster of swarm {self.roster.swarm!r} has no vehicle "
+                                  f"{missing[0]} ({self.world.name} flies {n})")
+            BusAuth.from_key_dir(opts.keys, GROUND_ID)  # the ground station's own key must be there and match
+        self._key_tmp: tempfile.TemporaryDirectory | None = None
 
     def say(self, text: str) -> None:
         if not self.o.quiet:
@@ -137,18 +182,35 @@ class SitlRun:
                 break
         raise EpisodeError(f"emulator did not become ready: {emu.log_tail()}")
 
-    def _start_agents(self, ep_dir: Path, info: dict, swarm: str) -> list[Child]:
+    def _episode_keys(self, index: int, swarm: str, vehicles: int) -> Path:
+        """The key directory of one episode: the given one, or a fresh one in the run's private temporary folder."""
+        if self.o.keys is not None:
+            return self.o.keys
+        if self._key_tmp is None:
+            self._key_tmp = tempfile.TemporaryDirectory(prefix="swarm-sitl-keys-")  # 0700: private keys inside
+        path = Path(self._key_tmp.name) / f"episode{index}"
+        make_key_dir(path, swarm, vehicles, force=True)
+        return path
+
+    def _start_agents(self, ep_dir: Path, info: dict, swarm: str, keys: Path) -> list[Child]:
         o = self.o
         agents = []
         n = len(info["vehicles"])
+        roster = load_roster(keys)
         for i, v in enumerate(info["vehicles"]):
+            member = roster.members.get(v["sysid"])
+            if member is None or member.role != v["role"]:
+                raise EpisodeError(f"{keys}: vehicle {v['sysid']} is the emulator's {v['role']}, the roster says "
+                                   f"{member.role if member else 'nothing'}")
             port = free_tcp_port()
             self.ports["zenoh_tcp"].append(port)
             argv = [PY, "-m", "swarm_bridge.cli", "--id", str(v["sysid"]), "--role", v["role"],
                     "--connect", f"udpout:127.0.0.1:{v['bind_port']}", "--policy", o.policy, "--swarm", swarm,
-                    "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--zenoh-connect", self.hub,
+                    "--zenoh-listen", f"{self.proto}/127.0.0.1:{port}", "--zenoh-connect", self.hub, "--keys", str(keys),
                     "--altitude", str(v["altitude"]), "--setpoint", o.setpoint, "--swarm-size", str(n),
                     "--stale-s", str(o.stale_s), "--leader-lost-s", str(o.leader_lost_s)]
+            if o.zenoh_config is not None:
+                argv += ["--zenoh-config", str(o.zenoh_config)]
             agents.append(self.children.start(f"agent{v['sysid']}", argv, ep_dir / f"agent{v['sysid']}.log"))
         return agents
 
@@ -162,22 +224,27 @@ class SitlRun:
         t0 = time.monotonic()
         ep_dir = o.out / "episodes" / f"{index:03d}_seed{seed}"
         ep_dir.mkdir(parents=True, exist_ok=True)
-        swarm = f"sitl-{index}-{seed}"
+        swarm = self.swarm_name(index, seed)
         ids: list[int] = []
         try:
             emu, info, truth = self._start_emulator(ep_dir, seed)
-            agents = self._start_agents(ep_dir, info, swarm)
+            keys = self._episode_keys(index, swarm, len(info["vehicles"]))
+            self.gs.use_swarm(swarm, BusAuth.from_key_dir(keys, GROUND_ID))
+            agents = self._start_agents(ep_dir, info, swarm, keys)
             ids = [v["sysid"] for v in info["vehicles"]]
             statuses = self.gs.status
             deadline = time.monotonic() + o.ready_timeout_s
+            next_report = time.monotonic() + READY_REPORT_S
             while not all(statuses.get(i, {}).get("state") == "ready" for i in ids):
                 self._check_alive(emu, agents)
                 failed = [s for i in ids if (s := statuses.get(i, {})).get("state") == "failed"]
                 if failed:
                     raise EpisodeError(f"agent {failed[0]['id']} failed: {failed[0].get('reason')}")
                 if time.monotonic() > deadline:
-                    raise EpisodeError(f"agents not READY after {o.ready_timeout_s:.0f} s: "
-                                       f"{ {i: statuses.get(i, {}).get('state') for i in ids} }")
+                    raise EpisodeError(f"agents not READY after {o.ready_timeout_s:.0f} s: {waiting_for(statuses, ids)}")
+                if time.monotonic() >= next_report:
+                    self.say(f"episode {index}: waiting for {waiting_for(statuses, ids)}")
+                    next_report = time.monotonic() + READY_REPORT_S
                 time.sleep(0.05)
             goal = tuple(info["goal"])
             mission_seq = 1
@@ -237,13 +304,13 @@ class SitlRun:
         o = self.o
         o.out.mkdir(parents=True, exist_ok=True)
         seeds = eval_episode_seeds(o.seed, o.episodes)
-        self.gs = GroundStation("sitl", listen=[self.hub])  # one hub for the run; each episode has its own swarm name
+        # one hub for the run; each episode has its own swarm name (and, unless --keys, its own keys)
+        self.gs = GroundStation("sitl", listen=[self.hub], config_file=o.zenoh_config)
         self.say(f"{self.world.name}: {len(seeds)} episode(s) at speed {o.speed:g}, Zenoh hub {self.hub}, out {o.out}")
         results: list[EpisodeResult] = []
         t0 = time.monotonic()
         try:
             for k, seed in enumerate(seeds):
-                self.gs.use_swarm(f"sitl-{k}-{seed}")
                 res = self.run_episode(k, seed)
                 results.append(res)
                 elapsed = time.monotonic() - t0
@@ -258,7 +325,12 @@ class SitlRun:
         finally:
             self.children.stop()
             self.gs.close()
+            if self._key_tmp is not None:
+                self._key_tmp.cleanup()
         return self._summary(results, time.monotonic() - t0)
+
+    def swarm_name(self, index: int, seed: int) -> str:
+        return self.roster.swarm if self.roster is not None else f"sitl-{index}-{seed}"
 
     def _summary(self, results: list[EpisodeResult], wall_s: float) -> dict[str, Any]:
         o = self.o
@@ -299,6 +371,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", choices=("spawn", "hover"), default="spawn",
                    help="episode start: 'spawn' = flying start at the world's spawn state, speed included, as the simulator "
                         "starts (default); 'hover' = from where take-off left each vehicle, at v_min")
+    p.add_argument("--keys", default=None, metavar="DIR",
+                   help="swarm key directory (swarm-keys) to sign the bus with; default: a fresh one per episode")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="Zenoh JSON5 config for the hub and every agent (TLS certificates switch the endpoints to tls/)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     p.add_argument("--quiet", action="store_true")
     return p
@@ -321,8 +397,10 @@ def main(argv: list[str] | None = None) -> int:
                        episode_steps=a.episode_steps, altitude_base=a.altitude_base, altitude_step=a.altitude_step,
                        leader_lost_s=a.leader_lost_s, stale_s=a.stale_s, plots=not a.no_plots, quiet=a.quiet, start=a.start)
     try:
+        opts.keys = Path(a.keys) if a.keys else None
+        opts.zenoh_config = Path(a.zenoh_config) if a.zenoh_config else None
         run = SitlRun(opts)
-    except (ConfigError, ManifestError, ValueError, OSError) as exc:
+    except (ConfigError, ManifestError, KeyDirError, BusConfigError, ValueError, OSError) as exc:
         print(f"swarm-sitl: {exc}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, _raise_interrupt)
