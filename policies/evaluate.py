@@ -25,6 +25,7 @@ from sim.env import BatchedSwarmEnv
 from sim.metrics import EpisodeCollector
 from sim.policy_runtime import OnnxSwarmPolicy
 from sim.recorder import TrajectoryRecorder
+from swarm_bridge.safety import InterventionStats, SafetyParams, filter_swarm
 
 eval_seeds = eval_slot_seeds
 
@@ -108,8 +109,12 @@ class PacketDropout:
 
 
 def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, drop_mode: str = "mask",
-             record_slots: int = 2, overrides: dict | None = None, progress: bool = True) -> tuple[dict[str, Any], list]:
-    """Run `episodes` episodes (one per slot) deterministically; returns (summary, trajectories)."""
+             record_slots: int = 2, overrides: dict | None = None, progress: bool = True,
+             safety: SafetyParams | None = None) -> tuple[dict[str, Any], list]:
+    """Run `episodes` episodes (one per slot) deterministically; returns (summary, trajectories).
+
+    `safety` runs the onboard separation filter (swarm_bridge.safety) on every vehicle between the
+    policy and the world, as each agent does in flight; the summary then carries `safety`."""
     env = BatchedSwarmEnv(world, episodes, autoreset=False, observation_profile=policy.profile, **(overrides or {}))
     roles = env.roles
     obs = env.reset(seeds=eval_seeds(seed, episodes))
@@ -117,10 +122,16 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
     recorder = TrajectoryRecorder(env, slots=range(min(record_slots, episodes)))
     recorder.begin()
     dropper = PacketDropout(p_drop, drop_mode, episodes, env.max_followers, seed)
+    stats = InterventionStats() if safety is not None else None
     done = np.zeros(episodes, bool)
     t0 = last = time.monotonic()
     for step in range(env.world.episode_steps):
         phys = dropper.act(policy, *obs)
+        if stats is not None:
+            filtered = filter_swarm(env.leader, env.followers, env.follower_mask, phys, env.obstacles, env.obstacle_mask, safety)
+            live = np.concatenate([np.ones((episodes, 1), bool), env.follower_mask], axis=1) & ~done[:, None]
+            stats.add(phys, filtered, live)
+            phys = filtered.action
         res = env.step(unscale_action(phys, roles))
         recorder.record(res)
         if "episode" in res.info:
@@ -139,7 +150,7 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
             break
     summary = collector.summary()
     summary.update({"world": world, "seed": seed, "p_drop": p_drop, "drop_mode": drop_mode, "profile": policy.profile,
-                    "eval_seed_base": EVAL_SEED_BASE})
+                    "eval_seed_base": EVAL_SEED_BASE, "safety": None if stats is None else stats.summary() | {"enabled": True}})
     return summary, recorder.episodes
 
 
@@ -147,12 +158,15 @@ def format_table(rows: dict[str, dict[str, Any]]) -> str:
     def ci(s, k):
         v, c = s.get(k), s.get(k + "_ci")
         return "-" if v is None else (f"{v:.3f} [{c[0]:.3f}, {c[1]:.3f}]" if c else f"{v:.3f}")
-    head = f"{'world':<8} {'episodes':>8}  {'SR [95% CI]':<24} {'FKR [95% CI]':<24} {'SMT [95% CI]':<28} {'mean success len':>16}"
+    head = (f"{'world':<8} {'episodes':>8}  {'SR [95% CI]':<24} {'FKR [95% CI]':<24} {'SMT [95% CI]':<28} {'mean success len':>16}"
+            f" {'min sep median':>14} {'vehicle coll.':>13}")
     lines = [head, "-" * len(head)]
     for name, s in rows.items():
         msl = s.get("mean_success_length")
+        sep = (s.get("min_separation") or {}).get("median")
+        vcol = s.get("collisions_by_cause", {}).get("vehicle_collision", 0)
         lines.append(f"{name:<8} {s['episodes']:>8}  {ci(s, 'sr'):<24} {ci(s, 'fkr'):<24} {ci(s, 'smt'):<28} "
-                     f"{'-' if msl is None else f'{msl:.1f}':>16}")
+                     f"{'-' if msl is None else f'{msl:.1f}':>16} {'-' if sep is None else f'{sep:.1f} m':>14} {vcol:>13}")
     return "\n".join(lines)
 
 
@@ -168,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", help="trajectory PNG (one world: this path; several: suffixed per world)")
     ap.add_argument("--metrics-plot", help="bar chart PNG of SR/FKR/SMT with 95%% CIs (default: next to --plot)")
     ap.add_argument("--static-obstacles", action="store_true", help="override obstacle_motion = static")
+    ap.add_argument("--safety", choices=("on", "off"), default="off",
+                    help="run the onboard separation filter on every vehicle (as swarm-sitl --safety on does)")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
@@ -177,7 +193,8 @@ def main(argv: list[str] | None = None) -> int:
     results: dict[str, dict[str, Any]] = {}
     trajectories: dict[str, list] = {}
     for w in worlds:
-        summary, trajs = evaluate(policy, w, args.episodes, args.seed, args.p_drop, args.drop_mode, overrides=overrides)
+        summary, trajs = evaluate(policy, w, args.episodes, args.seed, args.p_drop, args.drop_mode, overrides=overrides,
+                                  safety=SafetyParams() if args.safety == "on" else None)
         summary["policy"] = str(args.policy)
         results[Path(w).stem] = summary
         trajectories[Path(w).stem] = trajs

@@ -12,10 +12,26 @@ import matplotlib
 matplotlib.use("Agg")  # headless: CI and training machines have no display
 
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 from matplotlib.patches import Circle, Rectangle  # noqa: E402
 
 from sim.contract import AIRSPACE_X, AIRSPACE_Y, COLLISION_RADIUS, GOAL_RADIUS  # noqa: E402
 from sim.recorder import EpisodeTrajectory  # noqa: E402
+
+
+def closest_pair(record: EpisodeTrajectory):
+    """((position a, position b), distance, step) of the closest two active vehicles at any step
+    end of the episode, or None with fewer than two vehicles."""
+    both = np.concatenate([record.leader[1:, None, :2], record.followers[1:, :, :2]], axis=1)
+    alive = np.concatenate([[True], np.asarray(record.follower_mask, bool)])
+    i, j = np.triu_indices(both.shape[1], k=1)
+    keep = alive[i] & alive[j]
+    if not keep.any() or both.shape[0] == 0:
+        return None
+    i, j = i[keep], j[keep]
+    d = np.hypot(both[:, i, 0] - both[:, j, 0], both[:, i, 1] - both[:, j, 1])
+    t, k = np.unravel_index(int(np.argmin(d)), d.shape)
+    return (both[t, i[k]], both[t, j[k]]), float(d[t, k]), int(t) + 1
 
 
 def plot_episode(record: EpisodeTrajectory, path: str | Path, title: str | None = None) -> Path:
@@ -41,6 +57,13 @@ def plot_episode(record: EpisodeTrajectory, path: str | Path, title: str | None 
         f = record.followers[:, j]
         ax.plot(f[:, 0], f[:, 1], color=colors[j], lw=1.2, alpha=0.9, label=f"follower {j}")
         ax.plot(*f[0, :2], marker="o", color=colors[j], ms=4)
+
+    closest = closest_pair(record)
+    if closest is not None:
+        (a, b), d, t = closest
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="black", lw=1.5)
+        ax.add_patch(Circle(tuple((a + b) / 2), max(d / 2, 10.0), fill=False, ec="black", lw=1.4, ls="--",
+                            label=f"closest approach {d:.1f} m (step {t})"))
 
     ax.set_xlim(-20, AIRSPACE_X + 20)
     ax.set_ylim(-20, AIRSPACE_Y + 20)
