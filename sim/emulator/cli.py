@@ -1,7 +1,9 @@
 """`swarm-emulator`: the command line of the MAVLink SITL emulator.
 
 Prints one JSON "ready" line on stdout once every port is bound (the launcher parses it), serves until SIGINT or
-SIGTERM, then releases the ports and exits 0; counters go to stderr as JSON on the way out."""
+SIGTERM, then releases the ports and exits 0; counters go to stderr as JSON on the way out. Every argument is
+range-checked before anything binds: a bad one is refused with one line on stderr and exit status 2 (a port
+already taken: exit status 1)."""
 
 from __future__ import annotations
 
@@ -24,8 +26,15 @@ def _rate(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"expected MESSAGE=HZ, got {text!r}") from None
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (the usage text is what --help is for)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="swarm-emulator", description=__doc__.split("\n\n")[0])
+    p = _Parser(prog="swarm-emulator", description=__doc__.split("\n\n")[0])
     p.add_argument("--world", default="world5", help="world name (configs/worlds) or a TOML path")
     p.add_argument("--vehicles", type=int, default=None, help="vehicle count (default: 1 leader + the world's followers)")
     p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
@@ -51,6 +60,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "as in the simulator")
     p.add_argument("--signing-key", default=None, help="key file (32 bytes, 64 hex, or passphrase); {sysid} allowed")
     p.add_argument("--allow-unsigned", action="store_true", help="with --signing-key, accept unsigned frames too")
+    a = p.add_argument_group("airframe and wind (docs/emulator.md)")
+    a.add_argument("--airframe", choices=("multirotor", "unicycle"), default="multirotor",
+                   help="multirotor: first-order velocity tracking as PX4 / ArduCopter position control (default); "
+                        "unicycle: the paper's kinematics the policy was trained on (swarm-sitl's default)")
+    a.add_argument("--velocity-tau", type=float, default=0.5, help="multirotor velocity time constant, s")
+    a.add_argument("--tilt-max", type=float, default=None, help="multirotor tilt limit, degrees (default: PX4 45, ArduPilot 30)")
+    a.add_argument("--accel-max", type=float, default=None, help="cap on the multirotor's horizontal acceleration, m/s^2")
+    a.add_argument("--wind-speed", type=float, default=0.0, help="steady wind, m/s")
+    a.add_argument("--wind-from", type=float, default=0.0, help="compass direction the wind blows from, degrees")
+    a.add_argument("--wind-gust", type=float, default=0.0, help="gust standard deviation per horizontal axis, m/s")
+    a.add_argument("--wind-gust-tau", type=float, default=2.0, help="gust correlation time, s")
+    a.add_argument("--wind-seed", type=int, default=None, help="seed of the gusts (default: --seed)")
     return p
 
 
@@ -62,6 +83,9 @@ def config_from_args(a: argparse.Namespace) -> EmulatorConfig:
         rates=dict(a.rate), altitude_base=a.altitude_base, altitude_step=a.altitude_step,
         home=Geodetic(*a.home) if a.home else Geodetic(), truth_log=a.truth_log, episode_steps=a.episode_steps,
         signing_key=a.signing_key, allow_unsigned=a.allow_unsigned, start_at_spawn_state=a.start_at_spawn_state,
+        airframe=a.airframe, velocity_tau=a.velocity_tau, tilt_max_deg=a.tilt_max, accel_max=a.accel_max,
+        wind_speed=a.wind_speed, wind_from_deg=a.wind_from, wind_gust=a.wind_gust, wind_gust_tau=a.wind_gust_tau,
+        wind_seed=a.wind_seed,
     )
 
 
@@ -73,6 +97,10 @@ async def _serve(emu: Emulator) -> None:
     await emu.run()
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.allow_unsigned and not args.signing_key:
@@ -81,12 +109,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         emu = Emulator(config_from_args(args))
     except (ConfigError, ValueError, OSError) as exc:
-        print(f"swarm-emulator: {exc}", file=sys.stderr)
+        print(f"swarm-emulator: {_one_line(exc)}", file=sys.stderr)
         return 2
     try:
         asyncio.run(_serve(emu))
+    except ValueError as exc:  # a truth log that cannot be written
+        print(f"swarm-emulator: {_one_line(exc)}", file=sys.stderr)
+        return 2
     except OSError as exc:  # a port already taken
-        print(f"swarm-emulator: {exc}", file=sys.stderr)
+        print(f"swarm-emulator: {_one_line(exc)}", file=sys.stderr)
         return 1
     print(json.dumps({"event": "stopped", "emulated_s": round(emu.emu_time, 3), "slipped_s": round(emu.slipped_s, 3),
                       "counters": emu.counters()}), file=sys.stderr, flush=True)

@@ -24,8 +24,8 @@ from sim.emulator.episode import Episode, VehicleTruth
 from sim.emulator.mavlink import AUTOPILOT_COMPONENT, mavlink
 from sim.emulator.modes import flavour as get_flavour
 from sim.emulator.params import default_params
-from sim.emulator.services import (ftp_decline, mission_count, param_request_list, param_request_read, param_set,
-                                   ping, timesync)
+from sim.emulator.missions import MissionStore
+from sim.emulator.services import ftp_decline, param_request_list, param_request_read, param_set, ping, timesync
 from sim.emulator.setpoints import SetpointRejected, decode_setpoint
 from sim.emulator.signing import SigningPolicy, key_for
 from sim.emulator.spawning import swarm_spawn
@@ -45,7 +45,8 @@ MAX_EPISODE_STEPS = 1_000_000
 
 # Messages that carry target_system / target_component; others are for everyone.
 _TARGETED = {"COMMAND_LONG", "COMMAND_INT", "SET_POSITION_TARGET_LOCAL_NED", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
-             "PARAM_SET", "MISSION_REQUEST_LIST", "REQUEST_DATA_STREAM"}
+             "PARAM_SET", "REQUEST_DATA_STREAM", "MISSION_REQUEST_LIST", "MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT",
+             "MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT", "MISSION_ACK"}
 
 
 @dataclass
@@ -112,8 +113,8 @@ class EmulatorConfig:
             raise ValueError(f"flavour must be 'px4' or 'ardupilot', got {self.flavour!r}")
         if self.vehicles is not None and not 1 <= self.vehicles <= 1000:
             raise ValueError(f"vehicles must be in [1, 1000], got {self.vehicles}")
-        if not 0 <= self.seed < 2**63:
-            raise ValueError(f"seed must be in [0, 2^63), got {self.seed}")
+        if not 0 <= self.seed < 2**64:  # episode seeds are uint64 (sim.seeds)
+            raise ValueError(f"seed must be in [0, 2^64), got {self.seed}")
         if self.episode_steps is not None and not 1 <= self.episode_steps <= MAX_EPISODE_STEPS:
             raise ValueError(f"episode_steps must be in [1, {MAX_EPISODE_STEPS}], got {self.episode_steps}")
         for name in ("altitude_base", "altitude_step"):
@@ -166,14 +167,14 @@ def _check_port_block(name: str, base: int, n: int, zero_ok: bool = False) -> No
 
 def _check_host(name: str, host: str) -> None:
     import ipaddress
+    if host == "localhost":
+        return
     try:
-        if ipaddress.ip_address(host).version != 4:
-            raise ValueError(f"{name} {host!r}: the emulator speaks IPv4 UDP")
-    except ValueError as exc:
-        if "IPv4" in str(exc):
-            raise
-        if host != "localhost":
-            raise ValueError(f"{name} {host!r} is not an IPv4 address") from None
+        ok = ipaddress.ip_address(host).version == 4
+    except ValueError:
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} {host!r} is not an IPv4 address (the emulator speaks IPv4 UDP)")
 
 
 def _add_counters(total: LinkCounters, more: LinkCounters) -> None:
@@ -187,6 +188,7 @@ class VehicleSession:
     def __init__(self, emulator: "Emulator", vehicle: Vehicle, schedule: StreamSchedule):
         self.emulator, self.vehicle, self.schedule = emulator, vehicle, schedule
         self.links: list[Link] = []
+        self.missions = MissionStore()
 
     @property
     def emu_time(self) -> float:
@@ -307,7 +309,11 @@ class Emulator:
             raise
         self._links_open = True
         self.ready_info = self._ready_banner()
-        self.episode.open_log({k: v for k, v in self.ready_info.items() if k != "event"})
+        try:
+            self.episode.open_log({k: v for k, v in self.ready_info.items() if k != "event"})
+        except OSError as exc:
+            self._close_links()
+            raise ValueError(f"truth log {cfg.truth_log}: {exc.strerror or exc}") from None
 
     def _close_links(self) -> None:
         for sess in self.sessions:
@@ -429,8 +435,25 @@ class Emulator:
             ping(link, m, src_sys, src_comp)
         elif kind == "TIMESYNC":
             timesync(link, m)
+        elif kind.startswith("MISSION_"):
+            self._mission(sess, link, kind, m, (src_sys, src_comp))
+
+    @staticmethod
+    def _mission(sess: VehicleSession, link: Link, kind: str, m, partner: tuple[int, int]) -> None:
+        store, now = sess.missions, time.monotonic()
+        if kind == "MISSION_COUNT":
+            store.on_count(link, m, partner, now)
+        elif kind in ("MISSION_ITEM", "MISSION_ITEM_INT"):
+            store.on_item(link, m, partner, now, kind == "MISSION_ITEM_INT")
         elif kind == "MISSION_REQUEST_LIST":
-            mission_count(link, m, src_sys, src_comp)
+            store.on_request_list(link, m, partner)
+        elif kind in ("MISSION_REQUEST", "MISSION_REQUEST_INT"):
+            store.on_request(link, m, partner, kind == "MISSION_REQUEST_INT")
+        elif kind == "MISSION_CLEAR_ALL":
+            store.on_clear_all(link, m, partner)
+        elif kind == "MISSION_SET_CURRENT":
+            store.on_set_current(link, m, partner)
+        # MISSION_ACK closes a download on the GCS side: nothing to answer
 
     @staticmethod
     def _ack(link: Link, command: int, result: int, src_sys: int, src_comp: int) -> None:
@@ -505,6 +528,8 @@ class Emulator:
                 snap = sess.snapshot()
                 for name in due:
                     sess.send_named(name, None, snap)
+            if sess.missions.upload is not None:
+                sess.missions.service(now_wall)
             sess.send_owed()
             for lk in sess.links:
                 lk.flush()

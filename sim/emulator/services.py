@@ -1,4 +1,4 @@
-"""The small protocols beside commands: parameters, MAVLink FTP (declined), PING and TIMESYNC.
+"""The small protocols beside commands: parameters, MAVLink FTP (declined), PING and TIMESYNC (missions: missions.py).
 
 Each function answers one inbound message on the link it came from."""
 
@@ -74,8 +74,3 @@ def ping(link, msg, src_system: int, src_component: int) -> None:
 def timesync(link, msg) -> None:
     if int(msg.tc1) == 0:  # a request: answer with our clock in tc1 and their ts1 echoed
         link.send(link.mav.timesync_encode(time.monotonic_ns(), int(msg.ts1)))
-
-
-def mission_count(link, msg, src_system: int, src_component: int) -> None:
-    """An empty mission (and fence / rally): GCSs ask on connect and retry until answered."""
-    link.send(link.mav.mission_count_encode(src_system, src_component, 0, int(getattr(msg, "mission_type", 0))))

@@ -152,6 +152,8 @@ def obstacle_distance(mav, s: Snapshot):
 def autopilot_version(mav, s: Snapshot):
     px4 = s.vehicle.flavour.name == "px4"
     caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+            | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+            | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
             | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
             | (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE if px4 else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST))
     version = (1 << 24) | (14 << 16) | (0 << 8) | 255 if px4 else (4 << 24) | (5 << 16) | (0 << 8) | 255

@@ -46,9 +46,9 @@ class Link:
         self.sock.setblocking(False)
         try:
             self.sock.bind((host, bind_port))
-        except OSError:
+        except OSError as exc:
             self.sock.close()
-            raise
+            raise OSError(exc.errno, f"cannot bind UDP {host}:{bind_port} for system {sysid}: {exc.strerror}") from None
         self.port = self.sock.getsockname()[1]
         self.peers: OrderedDict[tuple[str, int], None] = OrderedDict()
         self.counters = LinkCounters()

@@ -39,8 +39,8 @@ class WindConfig:
             raise ValueError(f"gust standard deviation must be in [0, {MAX_GUST:g}] m/s, got {self.gust}")
         if not (math.isfinite(self.gust_tau) and 0.1 <= self.gust_tau <= 600.0):
             raise ValueError(f"gust correlation time must be in [0.1, 600] s, got {self.gust_tau}")
-        if not 0 <= self.seed < 2**63:
-            raise ValueError(f"wind seed must be in [0, 2^63), got {self.seed}")
+        if not 0 <= self.seed < 2**64:
+            raise ValueError(f"wind seed must be in [0, 2^64), got {self.seed}")
 
     def steady(self) -> np.ndarray:
         """The steady wind as a world (east, north) vector: it blows towards from_deg + 180."""
