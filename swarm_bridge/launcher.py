@@ -102,6 +102,8 @@ class SitlOptions:
     start: str = "spawn"  # "spawn": flying start at the spawn state, as the simulator; "hover": from take-off hover
     keys: Path | None = None  # a swarm-keys directory; None: a fresh one per episode
     zenoh_config: Path | None = None  # Zenoh JSON5 config for the hub and every agent (TLS, access control)
+    airframe: str = "unicycle"  # emulator --airframe: the unicycle is the kinematics the policy was trained on
+    dynamics: tuple[str, ...] = ()  # further emulator flags: --velocity-tau, --wind-* (see emulator_dynamics_argv)
 
 
 @dataclass
@@ -167,6 +169,7 @@ class SitlRun:
             argv += ["--episode-steps", str(o.episode_steps)]
         if o.start == "spawn":
             argv += ["--start-at-spawn-state"]
+        argv += ["--airframe", o.airframe, *o.dynamics]
         emu = self.children.start("emulator", argv, ep_dir / "emulator.log", stdout_pipe=True)
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
@@ -338,6 +341,7 @@ class SitlRun:
         doc: dict[str, Any] = summarize(records) if records else {"episodes": 0}
         doc.update({"world": self.world.name, "seed": o.seed, "policy": str(o.policy), "profile": self.manifest.profile,
                     "speed": o.speed, "flavour": o.flavour, "setpoint": o.setpoint, "mode": "sitl",
+                    "airframe": o.airframe, "dynamics": list(o.dynamics),
                     "episode_steps": o.episode_steps, "wall_s": round(wall_s, 2),
                     "errors": [{"index": r.index, "seed": r.seed, "error": r.error} for r in results if r.error],
                     "records": [r.to_dict() for r in results], "children": self.children.pids, "ports": self.ports})
@@ -371,6 +375,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", choices=("spawn", "hover"), default="spawn",
                    help="episode start: 'spawn' = flying start at the world's spawn state, speed included, as the simulator "
                         "starts (default); 'hover' = from where take-off left each vehicle, at v_min")
+    d = p.add_argument_group("emulated dynamics (passed to swarm-emulator; docs/emulator.md)")
+    d.add_argument("--airframe", choices=("unicycle", "multirotor"), default="unicycle",
+                   help="unicycle: the paper's kinematics the policy was trained on (default); multirotor: velocity lag, "
+                        "tilt limits, wind")
+    d.add_argument("--velocity-tau", type=float, default=None, help="multirotor velocity time constant, s")
+    d.add_argument("--wind-speed", type=float, default=None, help="steady wind, m/s (both airframes)")
+    d.add_argument("--wind-from", type=float, default=None, help="compass direction the wind blows from, degrees")
+    d.add_argument("--wind-gust", type=float, default=None, help="gust standard deviation per axis, m/s")
     p.add_argument("--keys", default=None, metavar="DIR",
                    help="swarm key directory (swarm-keys) to sign the bus with; default: a fresh one per episode")
     p.add_argument("--zenoh-config", default=None, metavar="FILE",
@@ -378,6 +390,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     p.add_argument("--quiet", action="store_true")
     return p
+
+
+def emulator_dynamics_argv(a: argparse.Namespace) -> tuple[str, ...]:
+    """The emulator flags for the dynamics options that were given, range-checked here by the emulator's own rules
+    (ValueError) so that a bad value stops the run before any episode starts."""
+    from sim.emulator.airframes import AirframeConfig
+    from sim.emulator.wind import WindConfig
+
+    AirframeConfig(a.airframe, 0.5 if a.velocity_tau is None else a.velocity_tau,
+                   wind=WindConfig(a.wind_speed or 0.0, a.wind_from or 0.0, a.wind_gust or 0.0)).validate()
+    flags = (("--velocity-tau", a.velocity_tau), ("--wind-speed", a.wind_speed), ("--wind-from", a.wind_from),
+             ("--wind-gust", a.wind_gust))
+    return tuple(x for flag, value in flags if value is not None for x in (flag, repr(float(value))))
 
 
 def _raise_interrupt(signum, frame):  # SIGTERM takes the same clean path as Ctrl-C
@@ -395,8 +420,10 @@ def main(argv: list[str] | None = None) -> int:
     opts = SitlOptions(world=a.world, policy=a.policy, episodes=a.episodes, speed=a.speed, out=Path(a.out), seed=a.seed,
                        flavour=a.flavour, setpoint=a.setpoint, telemetry_hz=a.telemetry_hz,
                        episode_steps=a.episode_steps, altitude_base=a.altitude_base, altitude_step=a.altitude_step,
-                       leader_lost_s=a.leader_lost_s, stale_s=a.stale_s, plots=not a.no_plots, quiet=a.quiet, start=a.start)
+                       leader_lost_s=a.leader_lost_s, stale_s=a.stale_s, plots=not a.no_plots, quiet=a.quiet, start=a.start,
+                       airframe=a.airframe)
     try:
+        opts.dynamics = emulator_dynamics_argv(a)
         opts.keys = Path(a.keys) if a.keys else None
         opts.zenoh_config = Path(a.zenoh_config) if a.zenoh_config else None
         run = SitlRun(opts)
