@@ -28,12 +28,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.contract import DT, FOLLOWER, LEADER
+from sim.contract import DT, FOLLOWER, LEADER, SENSOR_RANGE
 from swarm_bridge.auth import BusAuth
 from swarm_bridge.bus import Bus
 from swarm_bridge.link import LinkError, MavLink, SigningConfig, mavlink
 from swarm_bridge.payload import (FLAG_HOLDING, FLAG_NO_MISSION, FLAG_POLICY, FLAG_SENSOR_STALE, Mission, ObsSample)
 from swarm_bridge.policy import OnboardPolicy, follower_z, leader_z
+from swarm_bridge.safety import InterventionStats, SafetyParams, filter_actions
 from swarm_bridge.setpoints import SETPOINT_KINDS, ActionRefused, to_setpoint
 
 ROLE_NAMES = {"leader": LEADER, "follower": FOLLOWER}
@@ -91,6 +92,8 @@ class AgentConfig:
     signing_key: str | None = None
     allow_unsigned: bool = False
     swarm_size: int | None = None  # checked against the policy's max_followers when given
+    safety_enabled: bool = True  # the separation filter between the policy and the setpoints ([safety] enabled)
+    safety: SafetyParams = field(default_factory=SafetyParams)  # its settings ([safety] d_safe, margin, ...)
     keys: str | None = None  # swarm key directory (swarm-keys): signed bus; None: unsigned (insecure) bus
     zenoh_config: str | None = None  # Zenoh JSON5 config file instead of the built-in peer setup
 
@@ -143,6 +146,7 @@ class Agent:
         self.seq = 0
         self.ticks = 0
         self.policy_ticks = 0
+        self.safety_stats = InterventionStats()
         self.altitude_target = math.nan
         self.last_action: np.ndarray | None = None
         self.latency_s: deque[float] = deque(maxlen=200_000)  # LOCAL_POSITION_NED arrival -> setpoint sent
@@ -189,8 +193,17 @@ class Agent:
                 "mode": st.mode, "armed": st.armed, "t_ms": st.t_ms, "seq": self.seq,
                 "x": _num(st.x), "y": _num(st.y), "speed": _num(st.v), "psi": _num(st.psi), "alt": _num(st.altitude),
                 "setpoints": self.link.counters.sent_setpoints, "policy_ticks": self.policy_ticks,
+                "safety": self._safety_status(),
                 "bus": self.bus.counters(), "link": self.link.counter_dict(), "signed_bus": self.auth is not None,
                 "leader_heard": None if self.role == LEADER else self.bus.leader_heard(st.t_ms, self.leader_lost_ms)}
+
+    def _safety_status(self) -> dict:
+        if not self.cfg.safety_enabled:
+            return {"enabled": False}
+        s = self.safety_stats.summary()
+        return {"enabled": True, "intervention_rate": round(s["intervention_rate"], 4), "ticks": s["ticks"],
+                "interventions": s["interventions"],
+                "infeasible": s["infeasible"], "max_du": round(s["max_du"], 3), "max_domega": round(s["max_domega"], 3)}
 
     def _publish_status(self) -> None:
         if self.bus.session is not None:
@@ -469,6 +482,8 @@ class Agent:
             z_leader = leader.sample.z if age <= self.stale_ms else None  # stale: masked, not trusted
             others = [tm.sample.z for tm in self.bus.fresh(now, self.stale_ms, FOLLOWER)]
             action = self.policy.follower_action(z, z_leader, others)
+        if self.cfg.safety_enabled:
+            action = self._separate(action, now)
         try:
             sp = to_setpoint(self.cfg.setpoint, st.v, st.psi, float(action[0]), float(action[1]), self.role,
                              st.altitude, self.altitude_target)
@@ -480,6 +495,31 @@ class Agent:
         self.tick_wall.append(arrived)
         self.policy_ticks += 1
         self.last_action = action
+
+
+    def _separate(self, action: np.ndarray, now: float) -> np.ndarray:
+        """The separation filter (swarm_bridge.safety) on this vehicle's action: every teammate heard
+        within safety.max_age_s at its sample's age, and the obstacle OBSTACLE_DISTANCE reports."""
+        st = self.link.state
+        own = st.world_state()
+        heard = [tm for tm in self.bus.teammates.values() if tm.age_ms(now) <= self.cfg.safety.max_age_s * 1000.0]
+        mates = np.array([tm.sample.z[0:4] for tm in heard], dtype=np.float64).reshape(1, -1, 4)
+        ages = np.array([tm.age_ms(now) / 1000.0 for tm in heard]).reshape(1, -1)
+        roles = np.array([tm.sample.role for tm in heard]).reshape(1, -1)
+        rng, brg, fresh = st.proximity_now(now, self.sensor_stale_ms)
+        seen = bool(fresh and math.isfinite(rng) and rng < SENSOR_RANGE)
+        obstacle = np.array([[[own[0] + rng * math.cos(own[3] + brg), own[1] + rng * math.sin(own[3] + brg)]]]) if seen \
+            else np.zeros((1, 0, 2))
+        before = np.asarray(action, dtype=np.float64).reshape(1, 2)
+        res = filter_actions(own[None], before, np.array([self.role]), mates, ages, np.ones(ages.shape, bool),
+                             obstacle, np.ones((1, obstacle.shape[1]), bool), self.cfg.safety, mate_roles=roles)
+        self.safety_stats.add(before, res)
+        if res.intervened[0]:
+            self.log.debug("uav %d safety: [u, omega] %.3f, %.3f -> %.3f, %.3f (%d neighbours%s)", self.cfg.uav_id,
+                           before[0, 0], before[0, 1], res.action[0, 0], res.action[0, 1], int(res.neighbours[0]),
+                           "" if res.feasible[0] else ", no safe action")
+            return res.action[0]
+        return action
 
 
 def _num(x: float) -> float | None:

@@ -59,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm-size", type=int, default=None, help="vehicles in the swarm (checked against the policy)")
     p.add_argument("--signing-key", default=None, help="MAVLink 2 signing key file (32 bytes, 64 hex or a passphrase)")
     p.add_argument("--allow-unsigned", action="store_true", help="with --signing-key, accept unsigned frames")
+    p.add_argument("--safety", choices=("on", "off"), default=None,
+                   help="the separation filter between the policy and the setpoints (default: [safety].enabled, on)")
     p.add_argument("--stats-out", default=None, help="on exit, write control-loop timing (latency, tick intervals) as JSON")
     p.add_argument("--log-level", default="INFO")
     return p
@@ -72,6 +74,8 @@ def config_from_args(a: argparse.Namespace) -> AgentConfig:
     flags = {"swarm": swarm, "rate_hz": a.rate_hz, "setpoint": a.setpoint, "altitude": a.altitude, "on_end": a.on_end,
              "stale_s": a.stale_s, "leader_lost_s": a.leader_lost_s, "link_timeout_s": a.link_timeout_s}
     kw.update({k: v for k, v in flags.items() if v is not None})
+    if a.safety is not None:
+        kw["safety_enabled"] = a.safety == "on"
     return AgentConfig(uav_id=a.id, role=a.role, connect=a.connect, policy=a.policy, zenoh_listen=a.zenoh_listen,
                        zenoh_connect=a.zenoh_connect, zenoh_multicast=a.zenoh_multicast, target_system=a.sysid,
                        signing_key=a.signing_key, allow_unsigned=a.allow_unsigned, swarm_size=a.swarm_size,

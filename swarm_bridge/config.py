@@ -3,9 +3,12 @@ the key and the allowed range; command-line flags override what a file sets."""
 
 from __future__ import annotations
 
+import dataclasses
 import tomllib
 from pathlib import Path
 from typing import Any
+
+from swarm_bridge.safety import SafetyParams
 
 # key -> (type, low, high) for numbers, (str, allowed values) for strings
 AGENT_KEYS: dict[str, tuple] = {
@@ -38,6 +41,9 @@ def load_agent_config(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{p}: no such file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    unknown = sorted(set(doc) - {"agent", "safety"})
+    if unknown:
+        raise ConfigError(f"{p}: unknown table(s) {unknown}; known: ['agent', 'safety']")
     table = doc.get("agent")
     if not isinstance(table, dict):
         raise ConfigError(f"{p}: needs an [agent] table")
@@ -57,4 +63,32 @@ def load_agent_config(path: str | Path) -> dict[str, Any]:
             out[key] = value
     if out.get("leader_lost_s", 1.0) < out.get("stale_s", 0.5):
         raise ConfigError(f"{p}: [agent].leader_lost_s must be >= [agent].stale_s")
+    if "safety" in doc:
+        out.update(_safety_table(p, doc["safety"]))
     return out
+
+
+def _safety_table(p: Path, table: Any) -> dict[str, Any]:
+    """[safety]: `enabled` and the SafetyParams fields, validated; as AgentConfig keyword arguments."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{p}: [safety] must be a table")
+    known = {f.name for f in dataclasses.fields(SafetyParams)}
+    values: dict[str, float] = {}
+    enabled = True
+    for key, value in table.items():
+        if key == "enabled":
+            if not isinstance(value, bool):
+                raise ConfigError(f"{p}: [safety].enabled = {value!r} must be true or false")
+            enabled = value
+        elif key in known:
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"{p}: [safety].{key} = {value!r} must be a number")
+            values[key] = float(value)
+        else:
+            raise ConfigError(f"{p}: [safety].{key} is not a known key; known: {sorted(known | {'enabled'})}")
+    params = SafetyParams(**values)
+    try:
+        params.validate()
+    except ValueError as exc:
+        raise ConfigError(f"{p}: {str(exc).replace('safety.', '[safety].', 1)}") from None
+    return {"safety_enabled": enabled, "safety": params}

@@ -104,6 +104,7 @@ class SitlOptions:
     zenoh_config: Path | None = None  # Zenoh JSON5 config for the hub and every agent (TLS, access control)
     airframe: str = "unicycle"  # emulator --airframe: the unicycle is the kinematics the policy was trained on
     dynamics: tuple[str, ...] = ()  # further emulator flags: --velocity-tau, --wind-* (see emulator_dynamics_argv)
+    safety: str = "on"  # the agents' separation filter (swarm-agent --safety)
 
 
 @dataclass
@@ -116,11 +117,12 @@ class EpisodeResult:
     agents_held: bool = False
     agent_failsafes: list[str] = field(default_factory=list)
     start_speeds: list[float] = field(default_factory=list)
+    safety: dict[str, int] = field(default_factory=dict)  # the agents' filter counts, summed: ticks, interventions, infeasible
 
     def to_dict(self) -> dict[str, Any]:
         d = {"index": self.index, "seed": self.seed, "wall_s": round(self.wall_s, 2), "error": self.error,
              "agents_held": self.agents_held, "agent_failsafes": self.agent_failsafes,
-             "start_speeds": [round(v, 2) for v in self.start_speeds]}
+             "start_speeds": [round(v, 2) for v in self.start_speeds], "safety": self.safety}
         if self.record is not None:
             d.update(self.record.to_dict())
         return d
@@ -211,7 +213,7 @@ class SitlRun:
                     "--connect", f"udpout:127.0.0.1:{v['bind_port']}", "--policy", o.policy, "--swarm", swarm,
                     "--zenoh-listen", f"{self.proto}/127.0.0.1:{port}", "--zenoh-connect", self.hub, "--keys", str(keys),
                     "--altitude", str(v["altitude"]), "--setpoint", o.setpoint, "--swarm-size", str(n),
-                    "--stale-s", str(o.stale_s), "--leader-lost-s", str(o.leader_lost_s)]
+                    "--stale-s", str(o.stale_s), "--leader-lost-s", str(o.leader_lost_s), "--safety", o.safety]
             if o.zenoh_config is not None:
                 argv += ["--zenoh-config", str(o.zenoh_config)]
             agents.append(self.children.start(f"agent{v['sysid']}", argv, ep_dir / f"agent{v['sysid']}.log"))
@@ -278,6 +280,8 @@ class SitlRun:
             held = all(statuses.get(i, {}).get("state") in ("holding", "landing") for i in ids)
             failsafes = sorted({f"{i}: {s.get('reason')}" for i in ids if (s := statuses.get(i, {})).get("reason")
                                 and s.get("reason") not in ("mission ended",) and s.get("state") == "holding"})
+            safety = {k: sum(int(statuses.get(i, {}).get("safety", {}).get(k, 0)) for i in ids)
+                      for k in ("ticks", "interventions", "infeasible")}
             self.children.stop(agents)
             self.children.stop([emu], sig=signal.SIGINT)
             truth.poll()
@@ -287,7 +291,7 @@ class SitlRun:
             if o.plots:
                 self._plot(truth, record, ep_dir)
             return EpisodeResult(index, seed, record, time.monotonic() - t0, agents_held=held,
-                                 agent_failsafes=failsafes, start_speeds=start_speeds)
+                                 agent_failsafes=failsafes, start_speeds=start_speeds, safety=safety)
         except EpisodeError as exc:
             return EpisodeResult(index, seed, None, time.monotonic() - t0, error=str(exc))
         finally:
@@ -339,6 +343,9 @@ class SitlRun:
         o = self.o
         records = [r.record for r in results if r.record is not None]
         doc: dict[str, Any] = summarize(records) if records else {"episodes": 0}
+        counts = {k: sum(r.safety.get(k, 0) for r in results) for k in ("ticks", "interventions", "infeasible")}
+        doc["safety"] = {"enabled": o.safety == "on", **counts,
+                         "intervention_rate": counts["interventions"] / counts["ticks"] if counts["ticks"] else 0.0}
         doc.update({"world": self.world.name, "seed": o.seed, "policy": str(o.policy), "profile": self.manifest.profile,
                     "speed": o.speed, "flavour": o.flavour, "setpoint": o.setpoint, "mode": "sitl",
                     "airframe": o.airframe, "dynamics": list(o.dynamics),
@@ -387,6 +394,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="swarm key directory (swarm-keys) to sign the bus with; default: a fresh one per episode")
     p.add_argument("--zenoh-config", default=None, metavar="FILE",
                    help="Zenoh JSON5 config for the hub and every agent (TLS certificates switch the endpoints to tls/)")
+    p.add_argument("--safety", choices=("on", "off"), default="on",
+                   help="the agents' separation filter between the policy and the setpoints (default on)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     p.add_argument("--quiet", action="store_true")
     return p
@@ -421,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
                        flavour=a.flavour, setpoint=a.setpoint, telemetry_hz=a.telemetry_hz,
                        episode_steps=a.episode_steps, altitude_base=a.altitude_base, altitude_step=a.altitude_step,
                        leader_lost_s=a.leader_lost_s, stale_s=a.stale_s, plots=not a.no_plots, quiet=a.quiet, start=a.start,
-                       airframe=a.airframe)
+                       airframe=a.airframe, safety=a.safety)
     try:
         opts.dynamics = emulator_dynamics_argv(a)
         opts.keys = Path(a.keys) if a.keys else None
@@ -438,6 +447,8 @@ def main(argv: list[str] | None = None) -> int:
         print("swarm-sitl: interrupted; every child stopped", file=sys.stderr)
         return 130
     line = {k: doc.get(k) for k in ("world", "episodes", "sr", "fkr", "smt", "mean_success_length")}
+    line["min_separation_min"] = (doc.get("min_separation") or {}).get("min")
+    line["intervention_rate"] = doc["safety"]["intervention_rate"]
     print(json.dumps(line), flush=True)
     return 1 if doc["errors"] or not doc.get("episodes") else 0
 
