@@ -170,6 +170,15 @@ def format_table(rows: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _fail(message: str) -> int:
+    print(f"swarm-eval: {message}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="swarm-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policy", required=True, help="exported policy folder (manifest.json) or a swarm-train checkpoint")
@@ -187,22 +196,33 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
-    policy = load_policy(args.policy)
+    if not Path(args.policy).exists():
+        return _fail(f"--policy {args.policy}: no such file or folder")
+    try:
+        policy = load_policy(args.policy)
+    except Exception as exc:  # a truncated ONNX graph, a corrupt checkpoint, a bad manifest: say which, in one line
+        return _fail(f"cannot load policy {args.policy}: {_one_line(exc)}")
     worlds = [w for w in args.world.split(",") if w]
     overrides = {"obstacle_motion": "static"} if args.static_obstacles else {}
     results: dict[str, dict[str, Any]] = {}
     trajectories: dict[str, list] = {}
     for w in worlds:
-        summary, trajs = evaluate(policy, w, args.episodes, args.seed, args.p_drop, args.drop_mode, overrides=overrides,
-                                  safety=SafetyParams() if args.safety == "on" else None)
+        try:
+            summary, trajs = evaluate(policy, w, args.episodes, args.seed, args.p_drop, args.drop_mode,
+                                      overrides=overrides, safety=SafetyParams() if args.safety == "on" else None)
+        except ValueError as exc:  # an unknown world, a bad world file or option (ConfigError is a ValueError)
+            return _fail(_one_line(exc))
         summary["policy"] = str(args.policy)
         results[Path(w).stem] = summary
         trajectories[Path(w).stem] = trajs
     print(format_table(results))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         doc = results[next(iter(results))] if len(results) == 1 else results
-        Path(args.json).write_text(json.dumps(doc, indent=2))
+        try:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(json.dumps(doc, indent=2))
+        except OSError as exc:
+            return _fail(f"--json {args.json}: {exc.strerror or exc}")
     if args.plot or args.metrics_plot:
         from sim.plotting import plot_episode, plot_metrics
 

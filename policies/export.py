@@ -163,13 +163,36 @@ def export_policy(checkpoint: str | Path, out: str | Path, evaluation: dict | No
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _fail(message: str) -> int:
+    print(f"swarm-export: {message}", file=sys.stderr)
+    return 2
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="swarm-export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--evaluation", help="a swarm-eval JSON to record in the manifest")
     args = ap.parse_args(argv)
-    evaluation = json.loads(Path(args.evaluation).read_text()) if args.evaluation else None
+    if not Path(args.checkpoint).is_file():
+        return _fail(f"--checkpoint {args.checkpoint}: no such file")
+    try:
+        state = load(args.checkpoint)  # read once up front so a corrupt file is named as such, not a traceback
+    except Exception as exc:  # torch.load: UnpicklingError, EOFError, RuntimeError for a truncated zip, ...
+        return _fail(f"--checkpoint {args.checkpoint}: cannot read it ({_one_line(exc)})")
+    if not isinstance(state, dict) or "learner" not in state:
+        return _fail(f"--checkpoint {args.checkpoint}: not a swarm-train checkpoint (no 'learner' entry)")
+    del state
+    evaluation = None
+    if args.evaluation:
+        try:
+            evaluation = json.loads(Path(args.evaluation).read_text())
+        except (OSError, ValueError) as exc:
+            return _fail(f"--evaluation {args.evaluation}: {_one_line(exc)}")
     try:
         out = export_policy(args.checkpoint, args.out, evaluation)
     except ExportError as exc:
