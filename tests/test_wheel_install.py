@@ -26,9 +26,13 @@ NOT_ONBOARD = {"torch", "onnx", "matplotlib", "tensorboard", "tqdm", "pettingzoo
                "mavproxy"}
 
 
+def _clean_env() -> dict[str, str]:
+    """The environment without anything that would point Python back at the checkout or its venv."""
+    return {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME")}
+
+
 def _run(argv: list[str], cwd: Path, timeout: float = 300.0) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV", "PYTHONHOME")}
-    proc = subprocess.run(argv, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(argv, cwd=cwd, env=_clean_env(), capture_output=True, text=True, timeout=timeout)
     assert proc.returncode == 0, f"{' '.join(argv)} exited {proc.returncode}:\n{proc.stdout[-4000:]}\n{proc.stderr[-4000:]}"
     return proc
 
@@ -108,8 +112,12 @@ def test_fresh_venv_flies_sitl_from_outside_the_checkout(wheel, tmp_path):
     work = tmp_path / "elsewhere"
     work.mkdir()
     out = work / "sitl"
-    proc = _run([str(bindir / "swarm-sitl"), "--world", "world1", "--episodes", "1", "--policy", str(SHIPPED),
-                 "--speed", "5", "--out", str(out), "--quiet"], cwd=work, timeout=300)
+    argv = [str(bindir / "swarm-sitl"), "--world", "world1", "--episodes", "1", "--policy", str(SHIPPED), "--speed", "5",
+            "--out", str(out), "--quiet"]
+    proc = subprocess.run(argv, cwd=work, env=_clean_env(), capture_output=True, text=True, timeout=300)
+    if proc.returncode != 0:  # say which episode error it was, not just the exit code
+        errors = json.loads((out / "summary.json").read_text())["errors"] if (out / "summary.json").exists() else None
+        pytest.fail(f"swarm-sitl exited {proc.returncode}; errors {errors}\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
     line = json.loads(proc.stdout.strip().splitlines()[-1])
     assert line["world"] == "world1" and line["episodes"] == 1
     summary = json.loads((out / "summary.json").read_text())
