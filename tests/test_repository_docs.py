@@ -5,6 +5,7 @@ numbers, type masks, bus flags), and LICENSE is the Apache-2.0 text pyproject.to
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import re
 import struct
@@ -17,6 +18,7 @@ from sim import rewards
 from sim.policy_manifest import FOLLOWER_INPUTS, FORMAT, LEADER_INPUTS
 from sim.worlds import WorldConfig
 from swarm_bridge import payload
+from swarm_bridge.agent import State
 from swarm_bridge.modes import ARDUCOPTER_MODES, PX4_MODES
 from swarm_bridge.setpoints import MASK_ACCEL_YAW_RATE, MASK_VELOCITY_YAW_RATE
 
@@ -92,6 +94,16 @@ def test_interface_pages_match_the_code():
     assert f'"{FORMAT}"' in folder
     for name in (*LEADER_INPUTS, *FOLLOWER_INPUTS, "action"):
         assert f"`{name}`" in folder, f"docs/policy_folder.md does not describe the graph input {name}"
+
+
+def test_bus_page_schemas_parse_and_match_the_payloads():
+    schemas = [json.loads(block) for block in re.findall(r"```json\n(.*?)```", (DOCS / "bus.md").read_text(), re.S)]
+    mission = next(s for s in schemas if "mission" in s["title"])
+    status = next(s for s in schemas if "status" in s["title"])
+    assert mission["properties"]["v"]["const"] == payload.MISSION_VERSION
+    assert mission["properties"]["state"]["enum"] == list(payload.MISSION_STATES)
+    assert status["properties"]["v"]["const"] == payload.STATUS_VERSION
+    assert set(status["properties"]["state"]["enum"]) == {s.value for s in State}, "docs/bus.md: the agent's states"
 
 
 def test_license_is_the_apache_text_pyproject_declares():
