@@ -2,15 +2,28 @@
 
 `OnnxSwarmPolicy` loads leader.onnx and follower.onnx after checking the manifest, and answers
 the two questions a vehicle asks (my action as the leader, my action as follower j) as well as the
-batched question the evaluator asks (every vehicle of E episodes at once)."""
+batched question the evaluator asks (every vehicle of E episodes at once).
+
+Before it answers anything it checks the manifest against the graphs themselves (`check_graphs`): the metadata each
+graph was stamped with at export (profile, observation layout, limits, dt, max_followers, inputs) must equal the
+manifest's, the graphs' input names and observation widths must be the manifest's, and a fixed batch of probe
+inputs (saturating ones included) must give finite actions within the manifest's limits. A refusal names the field,
+the graph and both values. Only then is the manifest's own digest checked, so an edit is named when it touches
+a field that shapes what flies, and caught by the digest when it touches anything else."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 
-from sim.policy_manifest import PolicyManifest, load_manifest
+from sim.policy_manifest import (GRAPH_METADATA_KEY, ManifestError, PolicyManifest, check_manifest_digest,
+                                 graph_metadata, load_manifest)
+
+PROBE_BATCH = 64
+PROBE_SEED = 20240611
+LIMIT_TOLERANCE = 1e-3  # relative: float32 graphs land a hair outside tanh * limit
 
 
 def _session(path: Path):
@@ -26,11 +39,13 @@ class OnnxSwarmPolicy:
     """The leader and follower graphs of one exported policy (raw SI in, physical [u, omega] out)."""
 
     def __init__(self, policy_dir: str | Path) -> None:
-        self.manifest: PolicyManifest = load_manifest(policy_dir)
+        self.manifest: PolicyManifest = load_manifest(policy_dir, check_digest=False)
         self.leader = _session(self.manifest.file("leader"))
         self.follower = _session(self.manifest.file("follower"))
         self.obs_dim = self.manifest.obs_dim
         self.profile = self.manifest.profile
+        check_graphs(self)
+        check_manifest_digest(self.manifest.data, str(self.manifest.root / "manifest.json"))
 
     def leader_action(self, z_leader: np.ndarray, z_followers: np.ndarray, follower_mask: np.ndarray) -> np.ndarray:
         """(B, D), (B, F, D), (B, F) -> (B, 2) physical [u, omega]."""
@@ -77,3 +92,69 @@ class OnnxSwarmPolicy:
         flat[rows] = act
         out[:, 1:] = flat.reshape(E, F, 2)
         return out
+
+
+def _differences(stated: dict, stamped: dict, prefix: str = "") -> list[str]:
+    out = []
+    for key in sorted(set(stated) | set(stamped)):
+        a, b = stated.get(key), stamped.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif a != b:
+            out.append(f"{prefix}{key}: manifest says {a!r}, the graph says {b!r}")
+    return out
+
+
+def check_graphs(policy: OnnxSwarmPolicy) -> None:
+    """Raise ManifestError when the manifest says something the graphs contradict (see the module docstring)."""
+    man = policy.manifest
+    data = man.data
+    for role, sess in (("leader", policy.leader), ("follower", policy.follower)):
+        where = f"{man.root / 'manifest.json'} vs {man.file(role).name}"
+        raw = sess.get_modelmeta().custom_metadata_map.get(GRAPH_METADATA_KEY)
+        if raw is None:
+            raise ManifestError(f"{where}: the graph carries no {GRAPH_METADATA_KEY} metadata (exported before "
+                                "tamper evidence; seal the folder with scripts/seal_policy.py or re-export it)")
+        try:
+            stamped = json.loads(raw)
+        except json.JSONDecodeError:
+            raise ManifestError(f"{where}: the graph's {GRAPH_METADATA_KEY} metadata is not JSON") from None
+        diffs = _differences(graph_metadata(data, role), stamped)
+        if diffs:
+            raise ManifestError(f"{where}: the manifest does not describe this graph: " + "; ".join(diffs))
+        names = [i.name for i in sess.get_inputs()]
+        if names != data["files"][role]["inputs"]:
+            raise ManifestError(f"{where}: the graph's inputs are {names}, the manifest says {data['files'][role]['inputs']}")
+        for i in sess.get_inputs():
+            if i.name.startswith("z_") and i.shape[-1] != man.obs_dim:
+                raise ManifestError(f"{where}: input {i.name} is {i.shape[-1]} wide, the manifest's observation has "
+                                    f"{man.obs_dim} fields")
+        outs = [o.name for o in sess.get_outputs()]
+        if outs != [data["files"][role]["output"]]:
+            raise ManifestError(f"{where}: the graph's outputs are {outs}, the manifest says {data['files'][role]['output']!r}")
+    _probe_limits(policy)
+
+
+def _probe_limits(policy: OnnxSwarmPolicy) -> None:
+    """Every probe action finite and within the manifest's limits (the graphs scale tanh by the limits themselves)."""
+    man = policy.manifest
+    rng = np.random.default_rng(PROBE_SEED)
+    B, D, F = PROBE_BATCH, man.obs_dim, man.max_followers
+    scale = np.where(rng.random((B, 1)) < 0.25, 1e4, 1e3).astype(np.float32)  # a quarter saturate the features
+    zl = (rng.standard_normal((B, D)) * scale).astype(np.float32)
+    zf = (rng.standard_normal((B, F, D)) * scale[:, :, None]).astype(np.float32)
+    fm = rng.random((B, F)) < 0.7
+    others = max(F - 1, 1)
+    lv = rng.random(B) < 0.8
+    acts = {"leader": policy.leader_action(zl, zf, fm),
+            "follower": policy.follower_action(zf[:, 0], zl, zf[:, 1:1 + others] if F > 1 else zf[:, :1], fm[:, 1:1 + others]
+                                               if F > 1 else np.zeros((B, 1), bool), lv)}
+    for role, act in acts.items():
+        lim = man.data["action"]["limits"][role]
+        bound = np.array([lim["u_max"], lim["omega_max"]]) * (1 + LIMIT_TOLERANCE)
+        if not np.isfinite(act).all():
+            raise ManifestError(f"{man.file(role)}: the graph gives non-finite actions on probe inputs")
+        worst = np.abs(act).max(axis=0)
+        if (worst > bound).any():
+            raise ManifestError(f"{man.file(role)}: the graph's actions reach |u| {worst[0]:.3f}, |omega| {worst[1]:.3f}, "
+                                f"beyond the manifest's limits u_max {lim['u_max']}, omega_max {lim['omega_max']}")

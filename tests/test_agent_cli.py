@@ -1,5 +1,5 @@
-"""swarm-agent / swarm-sitl start-up: clear errors for bad input, and the onboard package's import boundary
-(never torch, never `policies`)."""
+"""swarm-agent / swarm-sitl start-up: clear errors for bad input (no key directory, a key directory that does not
+fit, a bad Zenoh config), and the onboard package's import boundary (never torch, never `policies`)."""
 
 from __future__ import annotations
 
@@ -17,11 +17,11 @@ def test_swarm_bridge_imports_neither_torch_nor_policies():
 
 
 def test_agent_refuses_bad_inputs_clearly(tmp_path):
-    base = ["--id", "1", "--role", "leader", "--connect", "udpout:127.0.0.1:9"]
+    base = ["--id", "1", "--role", "leader", "--connect", "udpout:127.0.0.1:9", "--insecure-bus"]
     r = subprocess.run(AGENT + base + ["--policy", str(tmp_path)], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "no manifest" in r.stderr
     r = subprocess.run(AGENT + ["--id", "1", "--role", "leader", "--connect", "udp-ish:1", "--policy",
-                                "tests/data/policy_smoke"], capture_output=True, text=True, timeout=60)
+                                "tests/data/policy_smoke", "--insecure-bus"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "connection URL" in r.stderr
     r = subprocess.run(AGENT + base + ["--policy", "tests/data/policy_smoke", "--swarm-size", "9"], capture_output=True,
                        text=True, timeout=60)
@@ -29,3 +29,28 @@ def test_agent_refuses_bad_inputs_clearly(tmp_path):
     r = subprocess.run([sys.executable, "-m", "swarm_bridge.launcher", "--world", "nowhere", "--policy",
                         "tests/data/policy_smoke"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "nowhere" in r.stderr
+
+
+def test_agent_needs_a_key_directory_that_fits(tmp_path):
+    base = ["--connect", "udpout:127.0.0.1:9", "--policy", "tests/data/policy_smoke"]
+    r = subprocess.run(AGENT + ["--id", "1", "--role", "leader"] + base, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "no --keys DIR" in r.stderr and "Traceback" not in r.stderr
+    keys = tmp_path / "keys"
+    r = subprocess.run([sys.executable, "-m", "swarm_bridge.keys", "--swarm", "alpha", "--vehicles", "3", "--out", str(keys)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    cases = [(["--id", "2", "--role", "leader"], "uav 2 is the follower in the roster of swarm 'alpha', not a leader"),
+             (["--id", "7", "--role", "follower"], "id 7 is not in the roster"),
+             (["--id", "1", "--role", "leader", "--swarm", "beta"], "the roster is for swarm 'alpha'")]
+    for flags, message in cases:
+        r = subprocess.run(AGENT + flags + base + ["--keys", str(keys)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, (flags, r.stderr)
+    (keys / "uav3.key").write_text((keys / "uav2.key").read_text())  # someone else's key under uav 3's name
+    r = subprocess.run(AGENT + ["--id", "3", "--role", "follower"] + base + ["--keys", str(keys)], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "does not belong to id 3" in r.stderr, r.stderr
+    bad = tmp_path / "zenoh.json5"
+    bad.write_text("{ mode: 'peer', listen: { endpoints: [ 12 ] } ")
+    r = subprocess.run(AGENT + ["--id", "1", "--role", "leader"] + base + ["--keys", str(keys), "--zenoh-config", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "zenoh.json5" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr

@@ -32,7 +32,7 @@ def exported(checkpoint, tmp_path_factory):
 def test_export_writes_graphs_and_a_valid_manifest(exported):
     m = load_manifest(exported)
     assert (exported / "leader.onnx").stat().st_size > 0 and (exported / "follower.onnx").stat().st_size > 0
-    assert m.data["version"] == 1 and m.max_followers == 5
+    assert m.data["version"] == 2 and m.max_followers == 5  # version 2: digest and stamped graphs
     assert m.data["parity_max_abs_error"]["leader"] <= 1e-4
     assert m.data["action"]["limits"]["leader"]["u_max"] == 3.0
 
