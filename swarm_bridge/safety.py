@@ -36,8 +36,8 @@ a follower turns on a 28.6 m radius, at the 10 m/s floor on 9.5 m), more neighbo
 the turn rate can dodge at once, or a neighbour that does not filter and steers at us. Then the filter
 flies the action that violates the half-planes least (the largest worst-case slack) and reports
 `feasible = False`; there is no guarantee. The 10 Hz hold and a teammate's sample age are covered by
-widening r (one step of relative motion, and the worst drift of an unseen unicycle over the sample's
-age), not by proof."""
+widening r (a fixed buffer, one step of relative motion, and the worst drift of an unseen unicycle
+over the sample's age), not by proof."""
 
 from __future__ import annotations
 
@@ -66,12 +66,13 @@ class SafetyParams:
     max_age_s: float = 2.0  # s, older teammate samples are forgotten
     share: float = 0.5  # our part of a teammate pair's condition (the teammate takes the rest)
     trust_age_s: float = 0.3  # s, a teammate heard less recently may have lost its filter: we take it all
+    buffer: float = 1.0  # m, added to every keep-out radius: a pair riding the boundary dips by up to this between ticks
 
     def validate(self) -> None:
         """Raise ValueError naming the first setting out of range."""
         checks = {"d_safe": (0.5, 100.0), "margin": (0.0, 100.0), "obstacle_radius": (0.0, 500.0), "gamma": (0.01, 100.0),
                   "horizon_s": (0.1, 60.0), "max_age_s": (0.0, 60.0), "share": (0.05, 1.0),
-                  "trust_age_s": (0.0, 60.0)}
+                  "trust_age_s": (0.0, 60.0), "buffer": (0.0, 20.0)}
         for key, (lo, hi) in checks.items():
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
@@ -105,7 +106,7 @@ def _barrier_rows(own: np.ndarray, other_pos: np.ndarray, other_vel: np.ndarray,
     q = other_vel - velocity(own)[:, None]
     dist = np.hypot(pr[..., 0], pr[..., 1])
     speed = np.hypot(q[..., 0], q[..., 1])
-    r = radius + speed * DT  # one step of relative motion: the 10 Hz hold
+    r = radius + p.buffer + speed * DT  # plus one step of relative motion: the 10 Hz hold
     closing = np.maximum(0.0, -(pr * q).sum(-1) / np.maximum(dist, _TOL))
     active = valid & (dist < r + closing * p.horizon_s + 1.0)
 

@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 
-from sim.demo import main as demo_main
-from sim.demo import scripted_actions
+from policies.demo import main as demo_main
+from policies.demo import scripted_actions
 from sim.env import BatchedSwarmEnv
 from sim.metrics import summarize
 from sim.plotting import plot_episode, plot_metrics

@@ -2,7 +2,9 @@
 
 Writes the trajectory PNG, the trajectory JSON and the episode's metrics to --out. The controller
 (pure numpy, observations only) is a smoke test of the world, not a baseline: the leader heads
-for the goal, the followers chase the leader and match its speed."""
+for the goal, the followers chase the leader and match its speed. It knows nothing of its
+teammates, so it flies through the onboard separation filter (swarm_bridge.safety) by default, as
+an agent does (--safety off: without, and the followers collide with each other)."""
 
 from __future__ import annotations
 
@@ -13,10 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.contract import FOLLOWER_LIMITS, LEADER_LIMITS, wrap_angle
+from sim.contract import FOLLOWER_LIMITS, LEADER_LIMITS, scale_action, unscale_action, wrap_angle
 from sim.env import BatchedSwarmEnv
 from sim.metrics import summarize
 from sim.recorder import TrajectoryRecorder
+from swarm_bridge.safety import filter_swarm
 
 LEADER_CRUISE = 14.0  # m/s, slow enough for followers (up to 30 m/s) to catch up
 HEADING_GAIN = 2.0  # 1/s, turn rate per radian of heading error
@@ -39,14 +42,19 @@ def scripted_actions(obs_leader: np.ndarray, obs_followers: np.ndarray) -> np.nd
     return np.clip(np.concatenate([lead[:, None], foll], axis=1), -1.0, 1.0)
 
 
-def run_episode(world: str = "world5", seed: int = 0, **overrides):
-    """Fly one scripted episode; returns its EpisodeTrajectory."""
+def run_episode(world: str = "world5", seed: int = 0, safety: bool = True, **overrides):
+    """Fly one scripted episode (through the separation filter unless `safety` is False); returns its EpisodeTrajectory."""
     env = BatchedSwarmEnv(world, num_envs=1, autoreset=False, **overrides)
     z_l, z_f, _ = env.reset(seed=seed)
     rec = TrajectoryRecorder(env, slots=[0])
     rec.begin()
     while not rec.episodes:
-        res = env.step(scripted_actions(z_l, z_f))
+        action = scripted_actions(z_l, z_f)
+        if safety:
+            phys = filter_swarm(env.leader, env.followers, env.follower_mask, scale_action(action, env.roles),
+                                env.obstacles, env.obstacle_mask).action
+            action = unscale_action(phys, env.roles)
+        res = env.step(action)
         rec.record(res)
         z_l, z_f = res.obs_leader, res.obs_followers
     return rec.episodes[0]
@@ -58,18 +66,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="episode seed")
     ap.add_argument("--out", type=Path, default=Path("runs/demo"), help="output directory")
     ap.add_argument("--static", action="store_true", help="static obstacles (default: the world's motion)")
+    ap.add_argument("--safety", choices=("on", "off"), default="on", help="fly through the separation filter (default on)")
     args = ap.parse_args(argv)
 
     from sim.plotting import plot_episode  # matplotlib only when drawing
 
     overrides = {"obstacle_motion": "static"} if args.static else {}
-    ep = run_episode(args.world, args.seed, **overrides)
+    ep = run_episode(args.world, args.seed, safety=args.safety == "on", **overrides)
     args.out.mkdir(parents=True, exist_ok=True)
     png = plot_episode(ep, args.out / "trajectory.png",
                        title=f"{args.world} seed {args.seed}, scripted controller: {ep.outcome_name} after {ep.steps} steps")
     ep.to_json(args.out / "trajectory.json")
     record = ep.score()
-    summary = {"world": args.world, "seed": args.seed, "controller": "scripted (sim.demo)",
+    summary = {"world": args.world, "seed": args.seed, "controller": "scripted (policies.demo)", "safety": args.safety,
                "episode": record.to_dict(), "summary": summarize([record])}
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(f"{args.world} seed {args.seed}: {ep.outcome_name} after {ep.steps} steps, FKR {record.fkr:.2f}; "
