@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from sim import rewards
-from sim.policy_manifest import FOLLOWER_INPUTS, FORMAT, LEADER_INPUTS
+from sim.policy_manifest import FOLLOWER_INPUTS, FORMAT, LEADER_INPUTS, VERSION
 from sim.worlds import WorldConfig
 from swarm_bridge import payload
 from swarm_bridge.agent import State
@@ -91,7 +91,10 @@ def test_interface_pages_match_the_code():
     for name in ("FLAG_POLICY", "FLAG_HOLDING", "FLAG_SENSOR_STALE", "FLAG_NO_MISSION"):
         assert re.search(rf"\| {getattr(payload, name)} \| `{name}` \|", bus), f"docs/bus.md: {name}"
     folder = (DOCS / "policy_folder.md").read_text()
-    assert f'"{FORMAT}"' in folder
+    assert f'"{FORMAT}"' in folder and f"| `version` | integer | `{VERSION}` |" in folder
+    schema = json.loads((ROOT / "sim" / "manifest.schema.json").read_text())
+    undocumented = [k for k in schema["properties"] if f"| `{k}" not in folder]
+    assert not undocumented, f"docs/policy_folder.md does not describe the manifest fields {undocumented}"
     for name in (*LEADER_INPUTS, *FOLLOWER_INPUTS, "action"):
         assert f"`{name}`" in folder, f"docs/policy_folder.md does not describe the graph input {name}"
 
