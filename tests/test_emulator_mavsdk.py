@@ -11,7 +11,8 @@ import socket
 import pytest
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
-from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityBodyYawspeed
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, VelocityBodyYawspeed, VelocityNedYaw
+from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
 from sim.contract import LEADER, limits_for
@@ -100,5 +101,68 @@ async def test_mavsdk_flies_offboard_body_velocity(flavour, url_kind):
             assert emu.vehicle_state(0)["mode"] == ("HOLD" if flavour == "px4" else "BRAKE")
             await wait_until(lambda: emu.vehicle_state(0)["v"] == 0.0, timeout=3.0)  # braked to a hover
             assert emu.vehicle_state(1)["armed"] is False  # the other vehicle was not touched
+    finally:
+        emu.stop()
+
+
+@pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
+async def test_mavsdk_multirotor_offboard_during_takeoff_hover_rtl_and_land(flavour):
+    """The issue's MAVSDK session on the multirotor airframe: offboard started while the takeoff still climbs flies
+    the body velocity at once and stays OFFBOARD (no HOLD when the climb would have ended); a zero velocity hovers;
+    return_to_launch brings it home, down and disarmed; after a second takeoff, land() lands and disarms it."""
+    emu = Emulator(flavour=flavour, vehicles=1, bind_base=0, send_base=None, speed=SPEED, telemetry_hz=20,
+                   airframe="multirotor")
+    emu.start()
+    try:
+        url = f"udpout://127.0.0.1:{emu.ready_info['vehicles'][0]['bind_port']}"
+        async with Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION)) as mavsdk:
+            await mavsdk.add_any_connection(url)
+            system = await mavsdk.first_autopilot(timeout_s=10.0)
+            tel, act, off = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+            await first(tel.subscribe_health(), lambda h: h.is_armable and h.is_home_position_ok)
+            # return at the altitude it is at. MAVSDK 4.1 sets ArduPilot 4.7's RTL_ALT_M; the flavour is ArduCopter
+            # 4.5, whose RTL_ALT (cm) a 4.5 user sets as a parameter
+            if flavour == "px4":
+                await act.set_return_to_launch_altitude(0.0)
+            else:
+                await ParamAsync(system).set_param_float("RTL_ALT", 30.0)
+            home = emu.sessions[0].vehicle.home
+
+            await act.arm()
+            await act.takeoff()
+            await wait_until(lambda: emu.vehicle_state(0)["alt"] > 1.0)
+            assert emu.vehicle_state(0)["landed_state"] == 3  # still climbing
+            await off.set_velocity_body(VelocityBodyYawspeed(FORWARD, 0.0, 0.0, 0.0))
+            await off.start()
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD)
+            alt_then = emu.vehicle_state(0)["alt"]
+            await wait_until(lambda: emu.vehicle_state(0)["v"] > FORWARD - 0.1, timeout=5.0)
+            await asyncio.sleep(2.0)  # 10 s emulated: the climb to 20 m would have ended long ago
+            st = emu.vehicle_state(0)
+            assert st["mode"] == ("OFFBOARD" if flavour == "px4" else "GUIDED")
+            assert st["v"] == pytest.approx(FORWARD, abs=0.05) and st["alt"] == pytest.approx(alt_then, abs=1.0)
+            assert (await first(tel.subscribe_flight_mode())) == FlightMode.OFFBOARD
+
+            await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+            await wait_until(lambda: emu.vehicle_state(0)["v"] < 0.05, timeout=5.0)
+            a = emu.vehicle_state(0)
+            await asyncio.sleep(0.4)
+            b = emu.vehicle_state(0)
+            assert math.hypot(b["x"] - a["x"], b["y"] - a["y"]) < 0.1 and b["alt"] == pytest.approx(a["alt"], abs=0.05)
+
+            await act.return_to_launch()
+            await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.RETURN_TO_LAUNCH)
+            await first(tel.subscribe_armed(), lambda armed: not armed, timeout=30.0)
+            st = emu.vehicle_state(0)
+            assert st["alt"] == 0.0 and math.hypot(st["x"] - home[0], st["y"] - home[1]) < 3.0
+            assert not (await first(tel.subscribe_in_air()))
+
+            await act.arm()
+            await act.takeoff()
+            await first(tel.subscribe_in_air(), lambda a: a)
+            await wait_until(lambda: emu.vehicle_state(0)["landed_state"] == 2 and emu.vehicle_state(0)["alt"] > 1.5)
+            await act.land()
+            await first(tel.subscribe_armed(), lambda armed: not armed, timeout=30.0)
+            assert emu.vehicle_state(0)["alt"] == 0.0
     finally:
         emu.stop()
