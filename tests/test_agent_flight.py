@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import tempfile
 import time
 from pathlib import Path
 
@@ -14,7 +15,9 @@ import pytest
 
 from sim.emulator import Emulator
 from swarm_bridge.agent import Agent, AgentConfig, State
+from swarm_bridge.auth import BusAuth
 from swarm_bridge.bus import GroundStation, obs_key
+from swarm_bridge.keys import GROUND_ID, make_key_dir
 from swarm_bridge.payload import HEADER, MAGIC, Mission
 
 POLICY = Path(__file__).parent / "data" / "policy_smoke"
@@ -28,19 +31,24 @@ def free_tcp_port() -> int:
 
 
 class Swarm:
-    """An emulator (in a thread), a ground-station Zenoh hub and one in-process agent per vehicle."""
+    """An emulator (in a thread), a ground-station Zenoh hub and one in-process agent per vehicle, every bus sample
+    signed with a key directory of the swarm's own (the malformed-payload test injects unsigned ones on purpose)."""
 
     def __init__(self, vehicles: int, flavour: str = "px4", setpoint: str = "velocity", world: str = "world5",
-                 **agent_kw):
+                 signed: bool = True, **agent_kw):
         self.emu = Emulator(world=world, vehicles=vehicles, flavour=flavour, bind_base=0, send_base=None, speed=SPEED,
                             telemetry_hz=20.0, seed=11).start()
         self.info = self.emu.ready_info
         hub = f"tcp/127.0.0.1:{free_tcp_port()}"
-        self.gs = GroundStation("test", listen=[hub])
+        self._keys = tempfile.TemporaryDirectory(prefix="swarm-test-keys-")
+        keys = self._keys.name if signed else None
+        if signed:
+            make_key_dir(keys, "test", vehicles)
+        self.gs = GroundStation("test", listen=[hub], auth=BusAuth.from_key_dir(keys, GROUND_ID) if signed else None)
         self.agents = [Agent(AgentConfig(
             uav_id=i + 1, role=v["role"], connect=f"udpout:127.0.0.1:{v['bind_port']}", policy=str(POLICY),
             swarm="test", zenoh_listen=[f"tcp/127.0.0.1:{free_tcp_port()}"], zenoh_connect=[hub],
-            altitude=3.0 + i, setpoint=setpoint, **agent_kw)) for i, v in enumerate(self.info["vehicles"])]
+            altitude=3.0 + i, setpoint=setpoint, keys=keys, **agent_kw)) for i, v in enumerate(self.info["vehicles"])]
         self.tasks: list[asyncio.Task] = []
         self.goal = tuple(self.info["goal"])
 
@@ -72,6 +80,7 @@ class Swarm:
         await asyncio.wait_for(asyncio.gather(*self.tasks, return_exceptions=True), 15)
         self.gs.close()
         self.emu.stop()
+        self._keys.cleanup()
 
 
 @pytest.fixture
@@ -115,9 +124,10 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
     lead = s.agents[0]
     span_s = emu.episode.step * 0.1
     assert lead.policy_ticks == pytest.approx(span_s * 10, rel=0.25, abs=3)
-    # each agent heard every teammate on the bus
+    # each agent heard every teammate on the bus, every sample signed and verified
     for a in s.agents:
         assert set(a.bus.teammates) == {b.cfg.uav_id for b in s.agents} - {a.cfg.uav_id}
+        assert a.status()["signed_bus"] and a.bus.counters()["dropped"] == {}, a.bus.counters()
     assert set(s.gs.status) == {a.cfg.uav_id for a in s.agents}
 
     s.gs.publish(Mission(2, "end", s.goal))
@@ -137,7 +147,7 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
 
 
 async def test_malformed_bus_payloads_are_counted_and_ignored(swarm_factory):
-    s = swarm_factory(2)
+    s = swarm_factory(2, signed=False)  # the payload decoder's reasons; signed refusals: test_security_bus.py
     await s.fly(1.0)
     leader, follower = s.agents
     before = follower.policy_ticks
