@@ -351,7 +351,10 @@ class SitlRun:
                     "airframe": o.airframe, "dynamics": list(o.dynamics),
                     "episode_steps": o.episode_steps, "wall_s": round(wall_s, 2),
                     "errors": [{"index": r.index, "seed": r.seed, "error": r.error} for r in results if r.error],
-                    "records": [r.to_dict() for r in results], "children": self.children.pids, "ports": self.ports})
+                    "records": [r.to_dict() for r in results], "children": self.children.pids, "ports": self.ports,
+                    "bus": {"signed": True, "keys": str(o.keys) if o.keys else "a fresh key directory per episode",
+                            "zenoh_config": str(o.zenoh_config) if o.zenoh_config else None, "transport": self.proto,
+                            "ground_station": self.gs.counters() if self.gs is not None else None}})
         path = o.out / "summary.json"
         path.write_text(json.dumps(doc, indent=2))
         if records and o.plots:

@@ -74,6 +74,8 @@ def test_main_command_scores_plots_and_leaves_nothing_behind(tmp_path):
     assert 1 <= rec["length"] <= 60 and rec["agents_held"], rec
     assert (out / "episodes" / f"000_seed{rec['seed']}" / "trajectory.png").stat().st_size > 10_000
     assert json.loads(r.stdout.strip().splitlines()[-1])["episodes"] == 1
+    assert doc["bus"]["signed"] and doc["bus"]["transport"] == "tcp"  # signatures on by default, no --keys needed
+    assert doc["bus"]["ground_station"]["dropped"] == {}, doc["bus"]  # every agent status verified
     assert doc["children"] and not any(alive(p) for p in doc["children"])
     for port in doc["ports"]["zenoh_tcp"]:
         assert port_free(port, socket.SOCK_STREAM), port
