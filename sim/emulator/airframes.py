@@ -159,6 +159,14 @@ class UnicycleFleet:
     def reset_to(self, states: np.ndarray) -> None:
         """A flying start (nothing beyond the state array to reset)."""
 
+    def velocities(self, state: np.ndarray) -> np.ndarray | None:
+        """World ground velocities (n, 2) when some differ from v along psi (wind), else None."""
+        if self.wind is None:
+            return None
+        carried = getattr(self, "_carried", np.zeros(self.n, bool))
+        v, psi = state[:, 2], state[:, 3]
+        return np.stack([v * np.cos(psi), v * np.sin(psi)], axis=1) + np.where(carried[:, None], self.wind.now, 0.0)
+
     def velocity(self, i: int, state: np.ndarray) -> tuple[float, float] | None:
         """World ground velocity of vehicle i when it differs from v along psi (wind), else None."""
         if self.wind is None or not getattr(self, "_carried", np.zeros(self.n, bool))[i]:
@@ -307,6 +315,9 @@ class MultirotorFleet:
 
     def velocity(self, i: int, state: np.ndarray) -> tuple[float, float]:
         return float(self.vel[i, 0]), float(self.vel[i, 1])
+
+    def velocities(self, state: np.ndarray) -> np.ndarray:
+        return self.vel
 
 
 def make_fleet(cfg: AirframeConfig, roles: np.ndarray, vehicles) -> UnicycleFleet | MultirotorFleet:

@@ -29,7 +29,8 @@ from sim.emulator.services import ftp_decline, param_request_list, param_request
 from sim.emulator.setpoints import SetpointRejected, decode_setpoint
 from sim.emulator.signing import SigningPolicy, key_for
 from sim.emulator.spawning import swarm_spawn
-from sim.emulator.telemetry import BUILDERS, DEFAULT_RATES, FAST_STREAMS, Geodetic, Snapshot, StreamSchedule
+from sim.emulator.fleet_telemetry import FAST, FleetTelemetry
+from sim.emulator.telemetry import BUILDERS, DEFAULT_RATES, FAST_STREAMS, FleetSchedule, Geodetic, Snapshot, StreamSchedule
 from sim.emulator.transport import Link, LinkCounters
 from sim.emulator.vehicle import MAX_TAKEOFF_ALT, MIN_TAKEOFF_ALT, Vehicle
 from sim.emulator.wind import WindConfig
@@ -252,6 +253,9 @@ class Emulator:
         if unknown:
             raise ValueError(f"unknown telemetry message(s) {sorted(unknown)}; known: {sorted(BUILDERS)}")
         self.sessions: list[VehicleSession] = []
+        # stagger streams across vehicles so N vehicles do not all send in the same tick
+        phases = np.arange(self.n) / max(self.n, 1) * (1.0 / max(cfg.telemetry_hz, 1.0))
+        self.schedule = FleetSchedule(self.n, rates, phases)
         for i in range(self.n):
             role = int(self.roles[i])
             alt = cfg.altitude_base + cfg.altitude_step * i
@@ -259,14 +263,13 @@ class Emulator:
                           params=default_params(cfg.flavour, i + 1, limits_for(role), alt, self.airframe),
                           cruise_altitude=alt, home_altitude_amsl=cfg.home.alt, airframe=self.airframe.kind,
                           home=(float(self.spawn.states[i, 0]), float(self.spawn.states[i, 1])))
-            # stagger streams across vehicles so N vehicles do not all send in the same tick
-            phase = (i / max(self.n, 1)) * (1.0 / max(cfg.telemetry_hz, 1.0))
-            self.sessions.append(VehicleSession(self, veh, StreamSchedule(rates, 0.0, phase)))
+            self.sessions.append(VehicleSession(self, veh, self.schedule.row(i)))
         steps = cfg.episode_steps if cfg.episode_steps is not None else self.spawn.world.episode_steps
         self.episode = Episode(self.spawn.world, self.spawn.goal.copy(), self.spawn.obstacles.copy(),
                                self.spawn.obstacle_vel.copy(), self.spawn.obstacle_mask.copy(), int(steps),
                                Path(cfg.truth_log) if cfg.truth_log else None)
         self.fleet = make_fleet(self.airframe, self.roles, [s.vehicle for s in self.sessions])
+        self.fast = FleetTelemetry(self) if cfg.signing_key is None else None
         self.on_ready: Callable[[dict[str, Any]], None] | None = None
         self._closed_counters = LinkCounters()  # what links counted before they closed (the exit summary)
         self._links_open = False
@@ -519,15 +522,30 @@ class Emulator:
         beat = now_wall >= self._next_heartbeat
         if beat:
             self._next_heartbeat = max(self._next_heartbeat + HEARTBEAT_PERIOD_S, now_wall - HEARTBEAT_PERIOD_S)
-        for sess in self.sessions:
-            due = sess.schedule.due(self.emu_time)
+        due = self.schedule.due(self.emu_time)
+        names = self.schedule.names
+        if self.fast is not None:  # the fleet's streams in one vectorised pass
+            streams, rare = [], []
+            for k in np.flatnonzero(due.any(axis=0)).tolist():
+                (streams if names[k] in FAST else rare).append((names[k], np.flatnonzero(due[:, k])))
             if beat:
-                due.append("HEARTBEAT")
-                sess.vehicle.state_changed = False
-            if due:
+                streams.append(("HEARTBEAT", np.arange(self.n)))
+            if streams:
+                self.fast.queue(streams, int(round(self.emu_time * 1000)))
+            for name, idx in rare:
+                for i in idx.tolist():
+                    self.sessions[i].send_named(name)
+        else:  # signed links: pymavlink frames and signs each message
+            for i in np.flatnonzero(due.any(axis=1) | beat).tolist():
+                sess = self.sessions[i]
                 snap = sess.snapshot()
-                for name in due:
-                    sess.send_named(name, None, snap)
+                for k in np.flatnonzero(due[i]).tolist():
+                    sess.send_named(names[k], None, snap)
+                if beat:
+                    sess.send_named("HEARTBEAT", None, snap)
+        for sess in self.sessions:
+            if beat:
+                sess.vehicle.state_changed = False
             if sess.missions.upload is not None:
                 sess.missions.service(now_wall)
             sess.send_owed()

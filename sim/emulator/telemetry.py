@@ -171,41 +171,59 @@ MESSAGE_ID = {mavlink.mavlink_map[i].msgname: i for i in mavlink.mavlink_map}
 NAME_BY_ID = {MESSAGE_ID[name]: name for name in BUILDERS}  # the messages REQUEST_MESSAGE / intervals can name
 
 
-class StreamSchedule:
-    """When each streamed message of one vehicle is next due, in emulated seconds; SET_MESSAGE_INTERVAL edits it."""
+STREAMS = [name for name in BUILDERS if name not in ("HEARTBEAT", "AUTOPILOT_VERSION")]  # what intervals can set
 
-    def __init__(self, rates: dict[str, float], start: float = 0.0, phase: float = 0.0):
-        self.default_rates = dict(rates)
-        self.period: dict[str, float] = {}
-        self.next_due: dict[str, float] = {}
-        for name, hz in rates.items():
-            self.set_rate(name, hz, start + phase)
+
+class FleetSchedule:
+    """When each streamed message of every vehicle is next due, in emulated seconds: arrays (vehicle, stream), so
+    one comparison per wake tells which of N vehicles owe which message. SET_MESSAGE_INTERVAL edits one row."""
+
+    def __init__(self, n: int, rates: dict[str, float], phases: np.ndarray, start: float = 0.0):
+        self.names = list(STREAMS)
+        self.column = {name: k for k, name in enumerate(self.names)}
+        self.default_rates = {name: float(rates.get(name, 0.0)) for name in self.names}
+        self.period = np.full((n, len(self.names)), np.inf)
+        self.next_due = np.full((n, len(self.names)), np.inf)
+        for name, hz in self.default_rates.items():
+            if hz > 0:
+                k = self.column[name]
+                self.period[:, k] = 1.0 / hz
+                self.next_due[:, k] = start + phases
+
+    def set_rate(self, i: int, name: str, hz: float, now: float) -> None:
+        """hz <= 0 stops the stream of vehicle i."""
+        k = self.column[name]
+        if hz <= 0:
+            self.period[i, k] = self.next_due[i, k] = np.inf
+        else:
+            self.period[i, k], self.next_due[i, k] = 1.0 / hz, now
+
+    def due(self, now: float) -> np.ndarray:
+        """(vehicle, stream) due at `now`, at most one each; a stream a period behind catches up on the next wakes, one
+        further behind is re-anchored (a stalled loop never answers with a burst)."""
+        d = now >= self.next_due - 1e-9  # the tolerance keeps float drift from pushing a send to the next tick
+        if d.any():
+            p = self.period
+            t = self.next_due + p
+            self.next_due = np.where(d, np.where(t > now - 2 * p, t, now + p), self.next_due)
+        return d
+
+    def row(self, i: int) -> "StreamSchedule":
+        return StreamSchedule(self, i)
+
+
+class StreamSchedule:
+    """One vehicle's row of the fleet schedule, as the command handlers edit it."""
+
+    def __init__(self, fleet: FleetSchedule, i: int):
+        self.fleet, self.i = fleet, i
 
     def set_rate(self, name: str, hz: float, now: float) -> None:
-        """hz <= 0 stops the stream."""
-        if hz <= 0:
-            self.period.pop(name, None)
-            self.next_due.pop(name, None)
-            return
-        self.period[name] = 1.0 / hz
-        self.next_due[name] = now
+        self.fleet.set_rate(self.i, name, hz, now)
 
     def reset_default(self, name: str, now: float) -> None:
-        self.set_rate(name, self.default_rates.get(name, 0.0), now)
+        self.set_rate(name, self.fleet.default_rates.get(name, 0.0), now)
 
     def interval_us(self, name: str) -> int:
-        p = self.period.get(name)
-        return -1 if p is None else int(round(p * 1e6))
-
-    def due(self, now: float) -> list[str]:
-        """Names due at `now`, at most one each; a stream a period behind catches up on the next wakes, one
-        further behind is re-anchored (a stalled loop never answers with a burst)."""
-        out = []
-        for name, t in self.next_due.items():
-            if now >= t - 1e-9:  # the tolerance keeps float drift from pushing a send to the next tick
-                out.append(name)
-                p = self.period[name]
-                t += p
-                self.next_due[name] = t if t > now - 2 * p else now + p
-        return out
-
+        p = self.fleet.period[self.i, self.fleet.column[name]] if name in self.fleet.column else np.inf
+        return -1 if not np.isfinite(p) else int(round(p * 1e6))
