@@ -291,3 +291,27 @@ async def test_a_flight_controller_reboot_is_caught_and_never_commanded(outage):
         emu.stop()
         if emu2 is not None:
             emu2.stop()
+
+
+def test_boot_monitor_reads_every_sign_of_a_new_boot_from_real_frames():
+    from swarm_bridge.boot import BootMonitor
+
+    parser = mavlink.MAVLink(None)
+    f = Frames()
+
+    def frames(send) -> list:
+        send()
+        return [m for d in f.take() for m in parser.parse_buffer(d)]
+
+    mon = BootMonitor()
+    seen = lambda send: [mon.observe(m.get_type(), m) for m in frames(send)]  # noqa: E731
+    armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | 1
+    assert seen(lambda: f.mav.heartbeat_send(2, 12, armed, 0, mavlink.MAV_STATE_ACTIVE)) == [None]
+    assert seen(lambda: f.mav.attitude_send(60_000, 0, 0, 0, 0, 0, 0)) == [None]
+    assert seen(lambda: f.mav.local_position_ned_send(59_700, 0, 0, 0, 0, 0, 0)) == [None]  # reordered, not a reboot
+    assert seen(lambda: f.mav.attitude_send(1_200, 0, 0, 0, 0, 0, 0)) == ["time_boot_ms went back from 60000 to 1200"]
+    assert seen(lambda: f.mav.attitude_send(1_300, 0, 0, 0, 0, 0, 0)) == [None]  # the new boot's clock is the reference
+    mon.expect_armed = True
+    assert seen(lambda: f.mav.heartbeat_send(2, 12, 1, 0, mavlink.MAV_STATE_STANDBY)) == ["the vehicle disarmed without being asked to"]
+    assert seen(lambda: f.mav.heartbeat_send(2, 12, 1, 0, mavlink.MAV_STATE_BOOT)) == ["the heartbeat reports MAV_STATE_BOOT"]
+    assert mon.reboots == 3
