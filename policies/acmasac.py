@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policies.networks import FollowerActor, LeaderActor, TwinCritic, squashed_sample
+from policies.networks import AttentionBlock, FollowerActor, LeaderActor, TwinAttention, TwinCritic, squashed_sample
 
 
 UPDATE_METRICS = ("loss_q_leader", "loss_q_follower", "loss_pi_leader", "loss_pi_follower", "alpha_leader",
@@ -43,14 +43,19 @@ class SACConfig:
 
 
 class ACMASAC(nn.Module):
-    """Leader actor, shared follower actor, twin critic (+ target) and one temperature per role."""
+    """Leader actor, shared follower actor, twin critic (+ target) and one temperature per role.
 
-    def __init__(self, cfg: SACConfig) -> None:
+    `actor_block` / `critic_block` make the mixing blocks (attention by default; C-MASAC passes the
+    mean-pooling blocks of policies.pooling, see policies.methods)."""
+
+    def __init__(self, cfg: SACConfig, actor_block: type[nn.Module] = AttentionBlock,
+                 critic_block: type[nn.Module] = TwinAttention) -> None:
         super().__init__()
         self.cfg = cfg
-        self.leader = LeaderActor(cfg.profile)
-        self.follower = FollowerActor(cfg.profile)
-        self.critic = TwinCritic(cfg.profile)
+        self._critic_block = critic_block
+        self.leader = LeaderActor(cfg.profile, actor_block)
+        self.follower = FollowerActor(cfg.profile, actor_block)
+        self.critic = TwinCritic(cfg.profile, critic_block)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.full((2,), float(np.log(cfg.init_alpha))))  # [leader, follower]
         self._make_optimizers()
@@ -65,7 +70,7 @@ class ACMASAC(nn.Module):
     # -- curriculum transfer -------------------------------------------------------------------
     def transfer(self) -> None:
         """Stage change: actors and temperatures kept, critics (and their optimiser) re-initialised."""
-        self.critic = TwinCritic(self.cfg.profile)
+        self.critic = TwinCritic(self.cfg.profile, self._critic_block)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=self.cfg.lr_critic, foreach=True)
 

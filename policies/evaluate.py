@@ -58,7 +58,15 @@ class TorchSwarmPolicy:
     act_batch = OnnxSwarmPolicy.act_batch
 
 
+CLASSIC_NAMES = ("rrtstar", "apf")  # controllers, not files: policies.classic
+
+
 def load_policy(path: str | Path):
+    """An exported folder, a swarm-train checkpoint, or a classic controller by name ('rrtstar', 'apf')."""
+    if str(path) in CLASSIC_NAMES:
+        from policies.classic import classic_policy
+
+        return classic_policy(str(path))
     p = Path(path)
     return TorchSwarmPolicy(p) if p.is_file() else OnnxSwarmPolicy(p)
 
@@ -118,6 +126,8 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
     env = BatchedSwarmEnv(world, episodes, autoreset=False, observation_profile=policy.profile, **(overrides or {}))
     roles = env.roles
     obs = env.reset(seeds=eval_seeds(seed, episodes))
+    if hasattr(policy, "bind"):  # a classic controller: the world's obstacles are its map (policies.classic)
+        policy.bind(env)
     collector = EpisodeCollector(target=episodes, first_per_slot=True)
     recorder = TrajectoryRecorder(env, slots=range(min(record_slots, episodes)))
     recorder.begin()
@@ -181,7 +191,8 @@ def _fail(message: str) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="swarm-eval", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", required=True, help="exported policy folder (manifest.json) or a swarm-train checkpoint")
+    ap.add_argument("--policy", required=True, help="exported policy folder (manifest.json), a swarm-train checkpoint, "
+                    "or a classic controller: rrtstar, apf")
     ap.add_argument("--world", default="world5", help="a world name or TOML path; several comma-separated")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
@@ -196,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
-    if not Path(args.policy).exists():
+    if args.policy not in CLASSIC_NAMES and not Path(args.policy).exists():
         return _fail(f"--policy {args.policy}: no such file or folder")
     try:
         policy = load_policy(args.policy)

@@ -19,8 +19,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from policies.acmasac import ACMASAC, SACConfig
+from policies.acmasac import ACMASAC
 from policies.checkpoint import load
+from policies.methods import learner_from_state
 from sim.contract import AIRSPACE_X, AIRSPACE_Y, FOLLOWER_LIMITS, LEADER_LIMITS, SENSOR_RANGE, obs_dim
 from sim.policy_manifest import FOLLOWER_INPUTS, LEADER_INPUTS, MANIFEST_NAME, build_manifest, load_manifest
 from sim.policy_runtime import OnnxSwarmPolicy
@@ -60,16 +61,14 @@ class FollowerPolicyGraph(nn.Module):
 
 
 def learner_from_checkpoint(path: str | Path) -> tuple[ACMASAC, dict]:
-    """The learner saved in a swarm-train checkpoint, in eval mode, and the checkpoint itself."""
+    """The learner saved in a swarm-train checkpoint, in eval mode, and the checkpoint itself.
+
+    The method (run.algorithm of the saved config) picks the networks (policies.methods); every
+    learned method's actors answer the same calls, so the graphs below export all of them."""
     state = load(path)
     if "learner" not in state:
         raise ValueError(f"{path}: not a swarm-train checkpoint (no 'learner' entry)")
-    cfg = SACConfig(**state["learner"]["cfg"])
-    learner = ACMASAC(cfg)
-    learner.leader.load_state_dict(state["learner"]["leader"])
-    learner.follower.load_state_dict(state["learner"]["follower"])
-    learner.eval()
-    return learner, state
+    return learner_from_state(state), state
 
 
 def random_observations(rng: np.random.Generator, b: int, n: int, dim: int) -> np.ndarray:

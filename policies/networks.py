@@ -105,13 +105,15 @@ def _split(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class LeaderActor(nn.Module):
-    """pi_L(z_L, {z_Fj}) with selective cross-entity attention over the followers."""
+    """pi_L(z_L, {z_Fj}) with selective cross-entity attention over the followers.
 
-    def __init__(self, profile: str) -> None:
+    `block` makes the mixing block (default AttentionBlock; C-MASAC passes policies.pooling.MeanPoolBlock)."""
+
+    def __init__(self, profile: str, block: type[nn.Module] = AttentionBlock) -> None:
         super().__init__()
         self.enc_leader = encoder(leader_feature_dim(profile))  # phi_e^L
         self.enc_follower = encoder(follower_feature_dim(profile))  # phi_e^F
-        self.attn = AttentionBlock()
+        self.attn = block()
         self.head = gaussian_head()
 
     def forward(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor):
@@ -128,12 +130,12 @@ class LeaderActor(nn.Module):
 class FollowerActor(nn.Module):
     """pi_F(z_Fi, z_L, {z_Fj}_{j != i}), shared by every follower: global context attention."""
 
-    def __init__(self, profile: str) -> None:
+    def __init__(self, profile: str, block: type[nn.Module] = AttentionBlock) -> None:
         super().__init__()
         self.enc_self = encoder(follower_feature_dim(profile))
         self.enc_leader = encoder(leader_feature_dim(profile))
         self.enc_other = encoder(follower_feature_dim(profile))
-        self.attn = AttentionBlock()
+        self.attn = block()
         self.head = gaussian_head()
 
     def forward(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor,
@@ -246,14 +248,16 @@ class TwinAttention(nn.Module):
 
 
 class TwinCritic(nn.Module):
-    """Structured attention twin critic: Q_L and every Q_Fj from all (z, a) pairs, both twins at once."""
+    """Structured attention twin critic: Q_L and every Q_Fj from all (z, a) pairs, both twins at once.
 
-    def __init__(self, profile: str) -> None:
+    `block` makes the two mixing blocks (default TwinAttention; C-MASAC passes policies.pooling.TwinMeanPool)."""
+
+    def __init__(self, profile: str, block: type[nn.Module] = TwinAttention) -> None:
         super().__init__()
         self.enc_leader = TwinMLP([leader_feature_dim(profile) + 2, HIDDEN, EMBED])
         self.enc_follower = TwinMLP([follower_feature_dim(profile) + 2, HIDDEN, EMBED])
-        self.attn_leader = TwinAttention()  # leader branch: query leader, keys followers (+ self)
-        self.attn_follower = TwinAttention()  # follower branch: query follower j, keys leader + followers
+        self.attn_leader = block()  # leader branch: query leader, keys followers (+ self)
+        self.attn_follower = block()  # follower branch: query follower j, keys leader + followers
         self.head_leader = TwinMLP([EMBED + 2, 128, 1], fp32_output=True)
         self.head_follower = TwinMLP([EMBED + 2, 128, 1], fp32_output=True)
 

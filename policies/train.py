@@ -1,6 +1,9 @@
 """`swarm-train`: AC-MASAC through the curriculum, with logs, atomic checkpoints and exact resume.
 
-    swarm-train --config configs/train/acmasac.toml --out runs/NAME [--resume] [--smoke]
+    swarm-train --config configs/train/acmasac.toml --out runs/NAME [--seed S] [--resume] [--smoke]
+
+`run.algorithm` picks the method (policies.methods, docs/methods.md); one config per method under
+configs/train/.
 
 The loop: batched environments collect experience with the stochastic policy; every vectorised
 step adds num_envs transitions to the current stage's sub-buffer and runs `updates_per_step`
@@ -19,11 +22,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from policies.acmasac import ACMASAC, UPDATE_METRICS
+from policies.acmasac import UPDATE_METRICS
 from policies.checkpoint import load, save_atomic
 from policies.curriculum import CurriculumManager
+from policies.methods import build_learner
 from policies.replay import StageReplay
-from policies.train_config import TrainConfig, build_train_config, load_train_config
+from policies.train_config import TrainConfig, build_train_config, check_method_keys, load_train_config
 from sim import rng
 from sim.env import BatchedSwarmEnv
 from sim.worlds import load_world
@@ -48,8 +52,8 @@ class Trainer:
         out.mkdir(parents=True, exist_ok=True)
         torch.set_num_threads(cfg.run.threads)
         torch.manual_seed(cfg.run.seed)
-        self.learner = ACMASAC(cfg.sac)
-        self.max_followers = load_world(cfg.curriculum.worlds[-1]).max_followers
+        self.max_followers = load_world(cfg.curriculum.worlds[-1]).max_followers  # (reads TOML only: no RNG)
+        self.learner = build_learner(cfg.run.algorithm, cfg.sac, cfg.mlp, self.max_followers)
         obs_dim = load_world(cfg.curriculum.worlds[0], observation_profile=cfg.run.profile).obs_dim
         c = cfg.curriculum
         self.replay = StageReplay(len(c.worlds), cfg.run.replay_capacity, self.max_followers, obs_dim, c.rho_base, c.rho_decay, c.rho_min)
@@ -59,6 +63,7 @@ class Trainer:
         self.wall_s = 0.0  # accumulated over sessions
         self.actor_frozen_until = 0  # update count before which only the critic learns (post-transfer warm-up)
         self.finished = False
+        self.curriculum_complete = False  # run.after_curriculum = "continue": the last stage is done, training goes on
         self._make_env()
 
     # -- environments --------------------------------------------------------------------------
@@ -79,7 +84,8 @@ class Trainer:
 
     def _counters(self) -> dict:
         return {"updates": self.updates, "transitions": self.transitions, "episodes": self.episodes,
-                "wall_s": self.wall_s, "finished": self.finished, "actor_frozen_until": self.actor_frozen_until}
+                "wall_s": self.wall_s, "finished": self.finished, "actor_frozen_until": self.actor_frozen_until,
+                "curriculum_complete": self.curriculum_complete}
 
     def save(self, name: str = CHECKPOINT) -> None:
         save_atomic(self.state(), self.out / name)
@@ -106,6 +112,7 @@ class Trainer:
         self.updates, self.transitions, self.episodes, self.wall_s, self.finished = (
             c["updates"], c["transitions"], c["episodes"], c["wall_s"], c["finished"])
         self.actor_frozen_until = c.get("actor_frozen_until", 0)
+        self.curriculum_complete = c.get("curriculum_complete", False)
         saved_warmup = s["config"]["run"].get("critic_warmup_updates", 1000)
         if self.actor_frozen_until and saved_warmup != self.cfg.run.critic_warmup_updates:
             # a resume that changes the warm-up applies it to the stage in progress too
@@ -240,7 +247,7 @@ class Trainer:
             # measures how far the goal was, not how stable the policy is.
             stage_done |= self.curriculum.record(bool(ep["success"][i]), float(ep["fkr"][i]), float(ep["return_leader"][i]))
         self._ep_fh.flush()
-        return stage_done
+        return stage_done and not self.curriculum_complete
 
     def _progress(self, rate: float, metrics: dict[str, float]) -> None:
         cur, r = self.curriculum, self.cfg.run
@@ -265,6 +272,13 @@ class Trainer:
         done_stage = cur.stage
         self.save(f"stage{done_stage}.pt")
         if not cur.advance():
+            if self.cfg.run.after_curriculum == "continue":
+                self.curriculum_complete = True
+                (self.out / "curriculum.json").write_text(json.dumps(cur.history, indent=2))
+                print(f"[train] final stage {done_stage} done at {self.updates} updates; training on in {cur.world} "
+                      f"to run.max_updates = {self.cfg.run.max_updates}", flush=True)
+                self.save()
+                return
             self.finished = True
             print(f"[train] final stage {done_stage} done", flush=True)
             return
@@ -285,6 +299,7 @@ def apply_overrides(cfg: TrainConfig, items: list[str]) -> TrainConfig:
     import tomllib
 
     doc = {k: v for k, v in cfg.to_dict().items() if k != "source"}
+    written: dict[str, dict] = {}
     for item in items:
         key, sep, value = item.partition("=")
         table, dot, name = key.strip().partition(".")
@@ -294,7 +309,9 @@ def apply_overrides(cfg: TrainConfig, items: list[str]) -> TrainConfig:
             doc[table][name] = tomllib.loads(f"v = {value.strip()}")["v"]
         except tomllib.TOMLDecodeError as exc:
             raise SystemExit(f"swarm-train: --set {item!r}: the value is not TOML: {exc}") from exc
+        written.setdefault(table, {})[name] = doc[table][name]
     out = build_train_config(doc, f"{cfg.source} (with --set {' '.join(items)})")
+    check_method_keys(out.run.algorithm, written, f"{cfg.source} (with --set {' '.join(items)})")
     out.source = cfg.source
     return out
 
@@ -304,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default="configs/train/acmasac.toml")
     ap.add_argument("--out", required=True, help="run folder (checkpoints, CSV and TensorBoard logs)")
     ap.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
+    ap.add_argument("--seed", type=int, help="override run.seed (a new run; with --resume it must equal the saved seed)")
     ap.add_argument("--smoke", action="store_true", help="a tiny run (a few hundred steps) for tests")
     ap.add_argument("--max-minutes", type=float, help="override run.max_minutes")
     ap.add_argument("--max-updates", type=int, help="override run.max_updates")
@@ -323,8 +341,17 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_train_config(args.config)
     if args.set:
         cfg = apply_overrides(cfg, args.set)
+    if args.seed is not None:
+        if args.seed < 0:
+            print(f"swarm-train: --seed {args.seed}: expected an integer >= 0", file=sys.stderr)
+            return 2
+        if args.resume and args.seed != cfg.run.seed:
+            print(f"swarm-train: --seed {args.seed}: the run in {out} was started with seed {cfg.run.seed}; "
+                  "a resume keeps it", file=sys.stderr)
+            return 2
+        cfg.run.seed = args.seed
     if args.smoke:
-        cfg.run.num_envs, cfg.run.warmup_transitions, cfg.run.max_updates = 4, 256, cfg.run.max_updates or 40
+        cfg.run.num_envs, cfg.run.warmup_transitions, cfg.run.max_updates = 4, 256, min(cfg.run.max_updates or 40, 40)
         cfg.sac.batch_size = 32
         cfg.run.log_every_s = 1.0
     if args.max_minutes is not None:

@@ -11,6 +11,8 @@ from typing import Any
 
 from policies.acmasac import SACConfig
 from policies.curriculum import CurriculumConfig
+from policies.methods import LEARNED, MLP_METHODS, SINGLE_WORLD, inert_keys_in
+from policies.mlp_learners import MLPConfig
 from sim.contract import PROFILES
 from sim.worlds import ConfigError, world_path
 
@@ -32,6 +34,9 @@ class RunConfig:
     critic_warmup_updates: int = 1000  # after each stage change, critic-only updates before the actors learn again
     critic_transfer: str = "reinit"  # at a stage change: "reinit" the critics (the paper) or "keep" them (decision)
     snapshot_every_s: float = 0.0  # > 0: a policy-only snapshot (actors, temperatures) in snaps/ this often
+    # when the last stage's criteria are met: "stop" the run there (the recipe) or "continue" training on the
+    # last world until run.max_updates (a fixed budget, as the method comparison needs; docs/methods.md)
+    after_curriculum: str = "stop"
 
 
 @dataclass
@@ -40,15 +45,20 @@ class TrainConfig:
     sac: SACConfig = field(default_factory=SACConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
     source: str = "<defaults>"
+    mlp: MLPConfig = field(default_factory=MLPConfig)  # [mlp]: read by masac and maddpg only
 
     def to_dict(self) -> dict[str, Any]:
-        return {"run": dataclasses.asdict(self.run), "sac": dataclasses.asdict(self.sac),
-                "curriculum": dataclasses.asdict(self.curriculum), "source": self.source}
+        out = {"run": dataclasses.asdict(self.run), "sac": dataclasses.asdict(self.sac),
+               "curriculum": dataclasses.asdict(self.curriculum), "source": self.source}
+        if self.run.algorithm in MLP_METHODS:
+            out["mlp"] = dataclasses.asdict(self.mlp)
+        return out
 
 
 CRITIC_TRANSFERS = ("reinit", "keep")
+AFTER_CURRICULUM = ("stop", "continue")
 _POSITIVE = {"num_envs", "updates_per_step", "batch_size", "window", "threads", "replay_capacity"}
-_UNIT = {"gamma", "tau", "sr_threshold", "fkr_threshold", "rho_base", "rho_decay", "rho_min"}
+_UNIT = {"gamma", "tau", "sr_threshold", "fkr_threshold", "rho_base", "rho_decay", "rho_min", "exploration_noise"}
 
 
 def _coerce(source: str, table: str, key: str, default: Any, value: Any) -> Any:
@@ -72,8 +82,10 @@ def _coerce(source: str, table: str, key: str, default: Any, value: Any) -> Any:
             raise ConfigError(f"{where}: expected a string, got {value!r}")
         if key == "profile" and value not in PROFILES:
             raise ConfigError(f"{where}: expected one of {list(PROFILES)}, got {value!r}")
-        if key == "algorithm" and value not in ("acmasac", "cmasac", "amasac"):
-            raise ConfigError(f"{where}: expected one of ['acmasac', 'cmasac', 'amasac'], got {value!r}")
+        if key == "algorithm" and value not in LEARNED:
+            raise ConfigError(f"{where}: expected one of {list(LEARNED)}, got {value!r}")
+        if key == "after_curriculum" and value not in AFTER_CURRICULUM:
+            raise ConfigError(f"{where}: expected one of {list(AFTER_CURRICULUM)}, got {value!r}")
         if key == "critic_transfer" and value not in CRITIC_TRANSFERS:
             raise ConfigError(f"{where}: expected one of {list(CRITIC_TRANSFERS)}, got {value!r}")
         return value
@@ -83,6 +95,8 @@ def _coerce(source: str, table: str, key: str, default: Any, value: Any) -> Any:
         kind = type(default[0])
         if not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
             raise ConfigError(f"{where}: expected a list of {kind.__name__}, got {value!r}")
+        if key == "hidden" and not all(v >= 1 for v in value):
+            raise ConfigError(f"{where}: expected widths >= 1, got {value!r}")
         if key == "worlds":
             for w in value:
                 try:
@@ -105,17 +119,31 @@ def _section(source: str, table: str, cls, data: dict) -> Any:
 
 
 def build_train_config(doc: dict, source: str = "<dict>") -> TrainConfig:
-    unknown = sorted(set(doc) - {"run", "sac", "curriculum"})
+    unknown = sorted(set(doc) - {"run", "sac", "curriculum", "mlp"})
     if unknown:
-        raise ConfigError(f"{source}: unknown table(s) {unknown}; expected [run], [sac], [curriculum]")
+        raise ConfigError(f"{source}: unknown table(s) {unknown}; expected [run], [sac], [curriculum], [mlp]")
     run = _section(source, "run", RunConfig, doc.get("run", {}))
     sac = _section(source, "sac", SACConfig, doc.get("sac", {}))
     cur = _section(source, "curriculum", CurriculumConfig, doc.get("curriculum", {}))
+    mlp = _section(source, "mlp", MLPConfig, doc.get("mlp", {}))
     sac.profile = run.profile
     if len(cur.max_episodes_per_stage) != len(cur.worlds):
         raise ConfigError(f"{source}: key 'curriculum.max_episodes_per_stage': expected {len(cur.worlds)} entries "
                           f"(one per world), got {len(cur.max_episodes_per_stage)}")
-    return TrainConfig(run, sac, cur, source)
+    if run.algorithm in SINGLE_WORLD and len(cur.worlds) != 1:
+        raise ConfigError(f"{source}: key 'curriculum.worlds': run.algorithm = {run.algorithm!r} trains on one world "
+                          f"(no curriculum), got {list(cur.worlds)}")
+    if run.after_curriculum == "continue" and run.max_updates == 0:
+        raise ConfigError(f"{source}: key 'run.after_curriculum': \"continue\" trains to run.max_updates, which is 0 (no cap)")
+    return TrainConfig(run, sac, cur, source, mlp)
+
+
+def check_method_keys(algorithm: str, doc: dict, source: str) -> None:
+    """Refuse keys written in `doc` ({table: {key: value}}: a file, or --set overrides) that `algorithm` does not read."""
+    inert = inert_keys_in(algorithm, doc)
+    if inert:
+        raise ConfigError(f"{source}: key '{inert[0]}' has no effect with run.algorithm = {algorithm!r}; remove it"
+                          + (f" (also {inert[1:]})" if len(inert) > 1 else ""))
 
 
 def load_train_config(path: str | Path) -> TrainConfig:
@@ -126,4 +154,6 @@ def load_train_config(path: str | Path) -> TrainConfig:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-    return build_train_config(doc, str(path))
+    cfg = build_train_config(doc, str(path))
+    check_method_keys(cfg.run.algorithm, doc, str(path))
+    return cfg
