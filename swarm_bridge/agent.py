@@ -38,6 +38,7 @@ from swarm_bridge.safety import InterventionStats, SafetyParams, filter_actions
 from swarm_bridge.setpoints import SETPOINT_KINDS, ActionRefused, to_setpoint
 
 ROLE_NAMES = {"leader": LEADER, "follower": FOLLOWER}
+STATUS_PERIOD_S = 0.1  # wall: periodic statuses at most 10 Hz, whatever the emulator's speed
 RESULT_ACCEPTED = 0
 
 
@@ -136,6 +137,7 @@ class Agent:
                        on_mission=self._on_mission_thread, auth=self.auth, config_file=cfg.zenoh_config)
         self.leader_id = self.auth.roster.leader_id if self.auth is not None else None
         self.fc_reboot_reason: str | None = None
+        self._status_sent = -math.inf
         self.state = State.CONNECTING
         self.reason = ""
         self.transitions: list[tuple[float, str, str, str]] = []  # (wall, from, to, reason)
@@ -205,7 +207,13 @@ class Agent:
                 "interventions": s["interventions"],
                 "infeasible": s["infeasible"], "max_du": round(s["max_du"], 3), "max_domega": round(s["max_domega"], 3)}
 
-    def _publish_status(self) -> None:
+    def _publish_status(self, periodic: bool = False) -> None:
+        """Publish the status now; a periodic one at most every STATUS_PERIOD_S of wall time (a transition always):
+        each is signed here and verified by the ground station, and at --speed 10 a tick comes every 10 ms."""
+        now = time.monotonic()
+        if periodic and now - self._status_sent < STATUS_PERIOD_S:
+            return
+        self._status_sent = now
         if self.bus.session is not None:
             try:
                 self.bus.publish_status(self.status())
@@ -381,12 +389,12 @@ class Agent:
                     if silent < 0.5:
                         self._transition(State.FC_REBOOT, self.fc_reboot_reason)
                     else:
-                        self._publish_status()
+                        self._publish_status(periodic=True)
                 elif silent < 0.5 and self._restored_boot_judged():
                     self._transition(State.HOLDING, "flight controller link restored")
                     self._spawn(self._hold_request("link restored"))
                 else:
-                    self._publish_status()  # no telemetry, no ticks: keep the ground informed from here
+                    self._publish_status(periodic=True)  # no telemetry, no ticks: keep the ground informed from here
             elif math.isfinite(silent) and silent > timeout and self.state not in (State.STOPPED,):
                 was = self.state.value
                 if self._sequence is not None:
@@ -467,7 +475,7 @@ class Agent:
             self._prestream_sent += 1
         if z is not None and on_bus and self.fc_reboot_reason is None:  # a new boot's position misleads teammates
             self.bus.publish_obs(ObsSample(self.cfg.uav_id, self.role, self.seq, int(now), z.astype(np.float32), flags))
-        self._publish_status()
+        self._publish_status(periodic=True)
 
     def _act(self, z, leader, now: float, arrived: float) -> None:
         st = self.link.state

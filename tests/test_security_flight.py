@@ -42,7 +42,7 @@ class SignedSwarm:
     """An emulator (thread), a signing ground station as the Zenoh hub, one in-process agent per vehicle."""
 
     def __init__(self, tmp: Path, vehicles: int, world: str = "world5", policy: Path = SMOKE, seed: int = 11,
-                 start: list[int] | None = None, **emu_kw):
+                 start: list[int] | None = None, agent_kw: dict | None = None, **emu_kw):
         self.keys = tmp / f"keys{len(list(tmp.glob('keys*')))}"
         make_key_dir(self.keys, "sec", vehicles)
         self.emu = Emulator(world=world, vehicles=vehicles, bind_base=0, send_base=None, speed=SPEED, telemetry_hz=20.0,
@@ -52,7 +52,7 @@ class SignedSwarm:
         self.agents = [Agent(AgentConfig(
             uav_id=i + 1, role=v["role"], connect=f"udpout:127.0.0.1:{v['bind_port']}", policy=str(policy), swarm="sec",
             zenoh_listen=[f"tcp/127.0.0.1:{free_tcp_port()}"], zenoh_connect=[self.hub], altitude=3.0 + i,
-            keys=str(self.keys))) for i, v in enumerate(self.emu.ready_info["vehicles"])]
+            keys=str(self.keys), **(agent_kw or {}))) for i, v in enumerate(self.emu.ready_info["vehicles"])]
         self.goal = tuple(self.emu.ready_info["goal"])
         self.tasks: dict[int, asyncio.Task] = {}
         for i in (range(vehicles) if start is None else start):
@@ -137,7 +137,9 @@ class Spoofer(threading.Thread):
 
 async def fly_pair(swarms, seed: int, spoof: bool) -> tuple[np.ndarray, SignedSwarm, Spoofer | None]:
     """Follower-to-leader distance per episode step over 15 s of episode time (world1, shipped policy)."""
-    s = swarms(2, world="world1", policy=SHIPPED, seed=seed, start_at_spawn_state=True)
+    # generous staleness bounds in both runs: a stall of this busy machine must not make one of the two runs hold
+    s = swarms(2, world="world1", policy=SHIPPED, seed=seed, start_at_spawn_state=True,
+               agent_kw={"stale_s": 2.0, "leader_lost_s": 5.0})
     spoofer = None
     if spoof:
         spoofer = Spoofer(s.hub, "sec")
