@@ -49,6 +49,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tick-hz", type=float, default=50.0, help="physics ticks per emulated second")
     p.add_argument("--telemetry-hz", type=float, default=50.0, help="ATTITUDE / LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate")
     p.add_argument("--rate", type=_rate, action="append", default=[], metavar="MSG=HZ", help="override one stream's rate")
+    p.add_argument("--telemetry-path", choices=("fleet", "per-vehicle"), default="fleet",
+                   help="fleet: all vehicles' streams framed in one vectorised pass (default); per-vehicle: pymavlink "
+                        "builds every message (what signed links use; the scale benchmark's baseline)")
     p.add_argument("--altitude-base", type=float, default=20.0)
     p.add_argument("--altitude-step", type=float, default=2.0)
     p.add_argument("--home", type=float, nargs=3, metavar=("LAT", "LON", "ALT"), default=None,
@@ -85,7 +88,7 @@ def config_from_args(a: argparse.Namespace) -> EmulatorConfig:
         signing_key=a.signing_key, allow_unsigned=a.allow_unsigned, start_at_spawn_state=a.start_at_spawn_state,
         airframe=a.airframe, velocity_tau=a.velocity_tau, tilt_max_deg=a.tilt_max, accel_max=a.accel_max,
         wind_speed=a.wind_speed, wind_from_deg=a.wind_from, wind_gust=a.wind_gust, wind_gust_tau=a.wind_gust_tau,
-        wind_seed=a.wind_seed,
+        wind_seed=a.wind_seed, telemetry_path=a.telemetry_path,
     )
 
 

@@ -32,7 +32,7 @@ from sim.emulator.spawning import swarm_spawn
 from sim.emulator.fleet_telemetry import FAST, FleetTelemetry
 from sim.emulator.telemetry import BUILDERS, DEFAULT_RATES, FAST_STREAMS, FleetSchedule, Geodetic, Snapshot, StreamSchedule
 from sim.emulator.transport import Link, LinkCounters
-from sim.emulator.vehicle import MAX_TAKEOFF_ALT, MIN_TAKEOFF_ALT, Vehicle
+from sim.emulator.vehicle import MAX_MAV_SYSID, MAX_TAKEOFF_ALT, MIN_TAKEOFF_ALT, Vehicle
 from sim.emulator.wind import WindConfig
 from sim.worlds import WorldConfig
 
@@ -43,6 +43,7 @@ HEARTBEAT_PERIOD_S = 1.0  # wall time: MAVSDK times a system out after 3 s of wa
 SIGNING_REFRESH_S = 1.0
 CLAMP_TOLERANCE = 1e-3  # m/s, rad/s: a setpoint this close to a limit is on it (float32 on the wire)
 MAX_EPISODE_STEPS = 1_000_000
+CATCHUP_PASSES = 2  # stream passes per wake: one, and one more for what a late wake owes
 
 # Messages that carry target_system / target_component; others are for everyone.
 _TARGETED = {"COMMAND_LONG", "COMMAND_INT", "SET_POSITION_TARGET_LOCAL_NED", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
@@ -92,6 +93,9 @@ class EmulatorConfig:
     wind_gust: float = 0.0  # m/s standard deviation of the gusts per axis
     wind_gust_tau: float = 2.0  # s correlation time of the gusts
     wind_seed: int | None = None  # None: the episode seed
+    # "fleet": streamed telemetry framed for every vehicle in one vectorised pass (sim.emulator.fleet_telemetry);
+    # "per-vehicle": pymavlink builds each message, as it must for signed links (and the scale benchmark's baseline)
+    telemetry_path: str = "fleet"
 
     def airframe_config(self) -> AirframeConfig:
         wind = WindConfig(self.wind_speed, self.wind_from_deg, self.wind_gust, self.wind_gust_tau,
@@ -112,6 +116,8 @@ class EmulatorConfig:
                 raise ValueError(f"rate of {name} must be in [0, tick_hz = {self.tick_hz:g}] Hz, got {hz}")
         if self.flavour not in ("px4", "ardupilot"):
             raise ValueError(f"flavour must be 'px4' or 'ardupilot', got {self.flavour!r}")
+        if self.telemetry_path not in ("fleet", "per-vehicle"):
+            raise ValueError(f"telemetry_path must be 'fleet' or 'per-vehicle', got {self.telemetry_path!r}")
         if self.vehicles is not None and not 1 <= self.vehicles <= 1000:
             raise ValueError(f"vehicles must be in [1, 1000], got {self.vehicles}")
         if not 0 <= self.seed < 2**64:  # episode seeds are uint64 (sim.seeds)
@@ -126,13 +132,25 @@ class EmulatorConfig:
         self.home.validate()
         self.airframe_config().validate()
 
+    def cruise_altitude(self, i: int) -> float:
+        """Vehicle i's altitude: altitude_base + altitude_step * i, the ladder starting again from the base for the
+        vehicles that would climb past MAX_TAKEOFF_ALT (or sink below MIN_TAKEOFF_ALT): 500 vehicles 2 m apart
+        from 20 m fly 241 rungs, neighbours stay apart."""
+        step = self.altitude_step
+        if step == 0:
+            return self.altitude_base
+        room = (MAX_TAKEOFF_ALT - self.altitude_base) if step > 0 else (self.altitude_base - MIN_TAKEOFF_ALT)
+        rungs = int(math.floor(room / abs(step) + 1e-9)) + 1
+        return self.altitude_base + step * (i % rungs)
+
     def validate_fleet(self, n: int) -> None:
         """The checks that need the vehicle count: port blocks and the altitude ladder."""
-        top = self.altitude_base + self.altitude_step * (n - 1)
-        for alt in (self.altitude_base, top):
-            if not MIN_TAKEOFF_ALT <= alt <= MAX_TAKEOFF_ALT:
-                raise ValueError(f"vehicle altitudes altitude_base + altitude_step * i must stay in "
-                                 f"[{MIN_TAKEOFF_ALT:g}, {MAX_TAKEOFF_ALT:g}] m, got {alt:g} m for {n} vehicles")
+        if not MIN_TAKEOFF_ALT <= self.altitude_base <= MAX_TAKEOFF_ALT:
+            raise ValueError(f"altitude_base must be in [{MIN_TAKEOFF_ALT:g}, {MAX_TAKEOFF_ALT:g}] m, "
+                             f"got {self.altitude_base:g}")
+        if not abs(self.altitude_step) <= MAX_TAKEOFF_ALT - MIN_TAKEOFF_ALT:
+            raise ValueError(f"altitude_step must be within +-{MAX_TAKEOFF_ALT - MIN_TAKEOFF_ALT:g} m, "
+                             f"got {self.altitude_step:g}")
         _check_port_block("bind_base", self.bind_base, n, zero_ok=True)
         if self.send_base is not None:
             _check_port_block("send_base", self.send_base, n)
@@ -258,9 +276,9 @@ class Emulator:
         self.schedule = FleetSchedule(self.n, rates, phases)
         for i in range(self.n):
             role = int(self.roles[i])
-            alt = cfg.altitude_base + cfg.altitude_step * i
+            alt = cfg.cruise_altitude(i)
             veh = Vehicle(index=i, role=role, flavour=self.flavour,
-                          params=default_params(cfg.flavour, i + 1, limits_for(role), alt, self.airframe),
+                          params=default_params(cfg.flavour, i % MAX_MAV_SYSID + 1, limits_for(role), alt, self.airframe),
                           cruise_altitude=alt, home_altitude_amsl=cfg.home.alt, airframe=self.airframe.kind,
                           home=(float(self.spawn.states[i, 0]), float(self.spawn.states[i, 1])))
             self.sessions.append(VehicleSession(self, veh, self.schedule.row(i)))
@@ -269,7 +287,7 @@ class Emulator:
                                self.spawn.obstacle_vel.copy(), self.spawn.obstacle_mask.copy(), int(steps),
                                Path(cfg.truth_log) if cfg.truth_log else None)
         self.fleet = make_fleet(self.airframe, self.roles, [s.vehicle for s in self.sessions])
-        self.fast = FleetTelemetry(self) if cfg.signing_key is None else None
+        self.fast = FleetTelemetry(self) if cfg.signing_key is None and cfg.telemetry_path == "fleet" else None
         self.on_ready: Callable[[dict[str, Any]], None] | None = None
         self._closed_counters = LinkCounters()  # what links counted before they closed (the exit summary)
         self._links_open = False
@@ -295,18 +313,18 @@ class Emulator:
         cfg = self.config
         try:
             for i, sess in enumerate(self.sessions):
-                sysid = i + 1
+                sysid = sess.vehicle.mav_sysid
                 bind = cfg.bind_ports[i] if cfg.bind_ports else (cfg.bind_base + i if cfg.bind_base else 0)
                 if cfg.send_ports is not None:
                     send = cfg.send_ports[i]
                 else:
                     send = cfg.send_base + i if cfg.send_base is not None else None
                 target = (cfg.send_host, send) if send else None
-                sess.links.append(Link(sysid, cfg.host, bind, target, self._signing_for(sysid, 0), "api"))
+                sess.links.append(Link(sysid, cfg.host, bind, target, self._signing_for(i + 1, 0), "api"))
                 if cfg.gcs_port:
                     gbind = cfg.gcs_bind_base + i if cfg.gcs_bind_base else 0
                     sess.links.append(Link(sysid, cfg.host, gbind, (cfg.send_host, cfg.gcs_port),
-                                           self._signing_for(sysid, 1), "gcs"))
+                                           self._signing_for(i + 1, 1), "gcs"))
         except OSError:
             self._close_links()
             raise
@@ -409,10 +427,10 @@ class Emulator:
         if kind == "HEARTBEAT":
             return
         if kind in _TARGETED:
-            if m.target_system not in (0, veh.sysid) or m.target_component not in (0, AUTOPILOT_COMPONENT):
+            if m.target_system not in (0, veh.mav_sysid) or m.target_component not in (0, AUTOPILOT_COMPONENT):
                 link.counters.wrong_target += 1
                 return
-        elif kind in ("SET_MODE", "FILE_TRANSFER_PROTOCOL") and m.target_system not in (0, veh.sysid):
+        elif kind in ("SET_MODE", "FILE_TRANSFER_PROTOCOL") and m.target_system not in (0, veh.mav_sysid):
             link.counters.wrong_target += 1
             return
         if kind == "COMMAND_LONG":
@@ -496,8 +514,7 @@ class Emulator:
     # ---- time ----------------------------------------------------------------------------------------------
     def _physics(self, dt: float, now_wall: float) -> None:
         st = self.state
-        guidance = [sess.vehicle.tick(float(st[i, 0]), float(st[i, 1]), float(st[i, 2]), float(st[i, 3]), dt, now_wall)
-                    for i, sess in enumerate(self.sessions)]
+        guidance = [sess.vehicle.tick(x, y, v, psi, dt, now_wall) for sess, (x, y, v, psi) in zip(self.sessions, st.tolist())]
         self.state, self.omega = self.fleet.step(st, guidance, dt)
         self.emu_time += dt
         ep = self.episode
@@ -522,27 +539,13 @@ class Emulator:
         beat = now_wall >= self._next_heartbeat
         if beat:
             self._next_heartbeat = max(self._next_heartbeat + HEARTBEAT_PERIOD_S, now_wall - HEARTBEAT_PERIOD_S)
-        due = self.schedule.due(self.emu_time)
-        names = self.schedule.names
-        if self.fast is not None:  # the fleet's streams in one vectorised pass
-            streams, rare = [], []
-            for k in np.flatnonzero(due.any(axis=0)).tolist():
-                (streams if names[k] in FAST else rare).append((names[k], np.flatnonzero(due[:, k])))
-            if beat:
-                streams.append(("HEARTBEAT", np.arange(self.n)))
-            if streams:
-                self.fast.queue(streams, int(round(self.emu_time * 1000)))
-            for name, idx in rare:
-                for i in idx.tolist():
-                    self.sessions[i].send_named(name)
-        else:  # signed links: pymavlink frames and signs each message
-            for i in np.flatnonzero(due.any(axis=1) | beat).tolist():
-                sess = self.sessions[i]
-                snap = sess.snapshot()
-                for k in np.flatnonzero(due[i]).tolist():
-                    sess.send_named(names[k], None, snap)
-                if beat:
-                    sess.send_named("HEARTBEAT", None, snap)
+        for p in range(CATCHUP_PASSES):
+            # a wake that came late (a busy machine) owes a stream two messages: a second pass sends the second, so
+            # a rate equal to the tick rate does not lose a message for every late wake
+            due = self.schedule.due(self.emu_time)
+            if p and not due.any():
+                break
+            self._send_streams(due, beat and p == 0)
         for sess in self.sessions:
             if beat:
                 sess.vehicle.state_changed = False
@@ -556,6 +559,30 @@ class Emulator:
             for sess in self.sessions:
                 for lk in sess.links:
                     lk.refresh_signing_clock()
+
+    def _send_streams(self, due: np.ndarray, beat: bool) -> None:
+        """Queue the messages `due` (vehicle, stream) owes, and a HEARTBEAT of every vehicle on a beat."""
+        names = self.schedule.names
+        if self.fast is not None:  # the fleet's streams in one vectorised pass
+            streams, rare = [], []
+            for k in np.flatnonzero(due.any(axis=0)).tolist():
+                (streams if names[k] in FAST else rare).append((names[k], np.flatnonzero(due[:, k])))
+            if beat:
+                streams.append(("HEARTBEAT", np.arange(self.n)))
+            if streams:
+                self.fast.queue(streams, int(round(self.emu_time * 1000)))
+            for name, idx in rare:
+                for i in idx.tolist():
+                    self.sessions[i].send_named(name)
+            return
+        # signed links (or asked for): pymavlink frames (and signs) each message
+        for i in np.flatnonzero(due.any(axis=1) | beat).tolist():
+            sess = self.sessions[i]
+            snap = sess.snapshot()
+            for k in np.flatnonzero(due[i]).tolist():
+                sess.send_named(names[k], None, snap)
+            if beat:
+                sess.send_named("HEARTBEAT", None, snap)
 
     async def run(self) -> None:
         """Serve until stop() (or request_stop()); sockets are closed on the way out."""

@@ -46,7 +46,7 @@ class FleetTelemetry:
     def __init__(self, emulator):
         self.emu = emulator
         self.packers = {name: Packer(name) for name in FAST}
-        self.sysid = np.array([s.vehicle.sysid for s in emulator.sessions])
+        self.sysid = np.array([s.vehicle.mav_sysid for s in emulator.sessions])
         home = emulator.config.home
         self.home = home
         self._east_scale = EARTH_RADIUS * math.cos(math.radians(home.lat))  # as Geodetic.to_global
@@ -141,28 +141,42 @@ class FleetTelemetry:
 
     # ---- frames onto links -----------------------------------------------------------------------------------
     def queue(self, streams: list[tuple[str, np.ndarray]], boot_ms: int) -> None:
-        """Frame every (message, vehicles) pair and queue the frames on each vehicle's links, in stream order."""
+        """Frame every (message, vehicles) pair and queue each vehicle's frames on its links, one block per link."""
         sessions = self.emu.sessions
+        n = len(sessions)
         kin = self.kinematics() if any(name in KINEMATIC for name, _ in streams) else None
         slots = max(len(s.links) for s in sessions)
         for j in range(slots):
-            have = [i for i, s in enumerate(sessions) if len(s.links) > j]
-            base = np.zeros(len(sessions), np.int64)
-            base[have] = [sessions[i].links[j].mav.seq for i in have]
-            count = np.zeros(len(sessions), np.int64)
-            queued: dict[int, list[bytes]] = {}
+            have = np.array([i for i, s in enumerate(sessions) if len(s.links) > j], dtype=np.int64)
+            links = [sessions[i].links[j] for i in have.tolist()]
+            base = np.zeros(n, np.int64)
+            base[have] = [lk.mav.seq for lk in links]
+            count = np.zeros(n, np.int64)
+            full, partial = [], []
             for name, idx in streams:
-                idx = idx if j == 0 else idx[np.isin(idx, have)]
+                if j > 0:
+                    idx = idx[np.isin(idx, have)]
                 if not len(idx):
                     continue
                 rows = self.payload(name, idx, boot_ms, kin)
                 seq = ((base[idx] + count[idx]) & 0xFF).astype(np.uint8)
                 frames = self.packers[name].frames(rows, seq, self.sysid[idx], AUTOPILOT_COMPONENT)
-                for i, f in zip(idx.tolist(), frames):
-                    queued.setdefault(i, []).append(f)
                 count[idx] += 1
-            for i, frames in queued.items():
-                link = sessions[i].links[j]
-                for f in frames:
-                    link.write(f)
-                link.mav.seq = int((base[i] + count[i]) & 0xFF)
+                (full if len(idx) == len(have) else partial).append((idx, frames))
+            if not (full or partial):
+                continue
+            # the streams every vehicle owes (the fast ones) are joined per vehicle at C speed; the staggered slow
+            # ones are added to the vehicles that owe them
+            blocks = list(map(b"".join, zip(*(f for _, f in full)))) if full else [b""] * len(have)
+            if partial:
+                pos = np.full(n, -1, np.int64)
+                pos[have] = np.arange(len(have))
+                for idx, frames in partial:
+                    for p, f in zip(pos[idx].tolist(), frames):
+                        blocks[p] += f
+            counts = count[have].tolist()
+            seqs = ((base[have] + count[have]) & 0xFF).tolist()
+            for lk, block, k, sq in zip(links, blocks, counts, seqs):
+                if k:
+                    lk.write_block(block, k)
+                    lk.mav.seq = sq

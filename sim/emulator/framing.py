@@ -74,7 +74,7 @@ class Packer:
         nz = raw != 0
         lens = plen - np.argmax(nz[:, ::-1], axis=1)  # MAVLink 2 drops trailing zero bytes (one byte at least)
         lens[~nz.any(axis=1)] = 1
-        width = HEADER_LEN + plen
+        width = HEADER_LEN + plen + 2  # room for the checksum right after the (truncated) payload
         buf = np.zeros((m, width), np.uint8)
         buf[:, 0] = 0xFD
         buf[:, 1] = lens
@@ -82,14 +82,14 @@ class Packer:
         buf[:, 5] = sysid
         buf[:, 6] = compid
         buf[:, 7], buf[:, 8], buf[:, 9] = self.msgid & 0xFF, (self.msgid >> 8) & 0xFF, self.msgid >> 16
-        buf[:, HEADER_LEN:] = raw
+        buf[:, HEADER_LEN:HEADER_LEN + plen] = raw
+        rows = np.arange(m)
+        ends = HEADER_LEN + lens  # where each frame's checksum goes
+        buf[rows, ends] = self.extra[0]  # the checksum covers len..payload and then CRC_EXTRA: put it there
+        view = memoryview(buf.tobytes())
+        starts = (rows * width).tolist()
+        crcs = np.array([mcrf4xx(view[o + 1:o + e + 1]) for o, e in zip(starts, ends.tolist())], dtype=np.uint16)
+        buf[rows, ends] = crcs & 0xFF
+        buf[rows, ends + 1] = crcs >> 8
         big = buf.tobytes()
-        view = memoryview(big)
-        extra, pack = self.extra, struct.Struct("<H").pack
-        out = []
-        o = 0
-        for n in lens.tolist():
-            end = o + HEADER_LEN + n
-            out.append(big[o:end] + pack(mcrf4xx(extra, mcrf4xx(view[o + 1:end]))))
-            o += width
-        return out
+        return [big[o:o + e + 2] for o, e in zip(starts, ends.tolist())]

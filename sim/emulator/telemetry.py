@@ -157,9 +157,9 @@ def autopilot_version(mav, s: Snapshot):
             | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
             | (mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE if px4 else mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST))
     version = (1 << 24) | (14 << 16) | (0 << 8) | 255 if px4 else (4 << 24) | (5 << 16) | (0 << 8) | 255
-    sysid = s.vehicle.sysid
-    return mav.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5357_0000 + sysid,
-                                        [sysid] + [0] * 17)
+    vid = s.vehicle.sysid  # the identity, unique beyond 254 vehicles: the uid tells repeated system ids apart
+    return mav.autopilot_version_encode(caps, version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0x5357_0000 + vid,
+                                        [vid & 0xFF, vid >> 8] + [0] * 16)
 
 
 BUILDERS: dict[str, Callable] = {

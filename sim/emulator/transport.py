@@ -54,6 +54,7 @@ class Link:
         self.counters = LinkCounters()
         self._pending: list[bytes] = []
         self._pending_len = 0
+        self._pending_frames = 0
         self.mav = mavlink.MAVLink(self, srcSystem=sysid, srcComponent=AUTOPILOT_COMPONENT)
         self.mav.robust_parsing = True
         self.signing = signing
@@ -70,18 +71,29 @@ class Link:
             self.flush()
         self._pending.append(buf)
         self._pending_len += len(buf)
+        self._pending_frames += 1
+
+    def write_block(self, data: bytes, frames: int) -> None:
+        """Queue `frames` ready-made frames joined in `data` (the fleet telemetry's: always under a datagram)."""
+        if self._pending_len + len(data) > MAX_BATCH_BYTES:
+            self.flush()
+        self._pending.append(data)
+        self._pending_len += len(data)
+        self._pending_frames += frames
 
     def flush(self) -> None:
         """Send the queued frames to the target and every known peer."""
         if not self._pending:
             return
-        data = b"".join(self._pending)
-        n = len(self._pending)
+        data = b"".join(self._pending) if len(self._pending) > 1 else self._pending[0]
+        n = self._pending_frames
         self._pending.clear()
         self._pending_len = 0
-        dests = list(self.peers)
-        if self.target is not None and self.target not in self.peers:
-            dests.append(self.target)
+        self._pending_frames = 0
+        peers, target = self.peers, self.target
+        dests = (target,) if not peers and target is not None else list(peers)
+        if peers and target is not None and target not in peers:
+            dests.append(target)
         for addr in dests:
             try:
                 self.sock.sendto(data, addr)

@@ -18,6 +18,7 @@ from sim.emulator.setpoints import Setpoint, on_arrival
 AIRBORNE_ALTITUDE = 0.5  # m: above this the multirotor can fly horizontally
 FORCE_DISARM_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM p2 that forces a disarm
 MIN_TAKEOFF_ALT, MAX_TAKEOFF_ALT = 1.0, 500.0
+MAX_MAV_SYSID = 254  # 255 is the ground station's by convention; 0 is broadcast
 LANDING_HOLD_SPEED = 1.0  # m/s: a multirotor landing at home holds that point at this speed
 ARRIVED_SPEED = 1.0  # m/s: RTL lands once home is within the acceptance radius and the vehicle this slow
 
@@ -60,7 +61,14 @@ class Vehicle:
 
     @property
     def sysid(self) -> int:
+        """The vehicle's identity (banner, truth log, key files): index + 1."""
         return self.index + 1
+
+    @property
+    def mav_sysid(self) -> int:
+        """The system id on the wire. MAVLink has 254 of them: vehicle 255 is system 1 again (every vehicle has its
+        own UDP port, so a client per vehicle never sees two with one id)."""
+        return self.index % MAX_MAV_SYSID + 1
 
     @property
     def behaviour(self) -> Behaviour:
