@@ -8,8 +8,9 @@ its ATTITUDE messages against the wall clock, and the telemetry rate from the MA
 per stream (ATTITUDE, LOCAL_POSITION_NED, GLOBAL_POSITION_INT at 50 Hz; SYS_STATUS, GPS_RAW_INT,
 EXTENDED_SYS_STATE, OBSTACLE_DISTANCE, HOME_POSITION, HEARTBEAT at their defaults). The baseline of the same run is
 the per-vehicle telemetry path (`--telemetry-path per-vehicle`: pymavlink builds every message, as before the fleet
-path) at --baseline vehicles. A stream is judged delivered (>= 97%) when every vehicle owes it at least 20 messages
-in the window (SYS_STATUS and faster at 10 s); HOME_POSITION and HEARTBEAT are reported only. How loaded the machine was comes from /proc/stat: the cores busy during each window,
+path) at --baseline vehicles. A stream is judged delivered (>= 97%) when every vehicle owes it at least 40 messages
+in the window (GPS_RAW_INT and faster at 10 s; one message more or less at the window edges is then <= 2.5%); the
+slower streams are reported only. How loaded the machine was comes from /proc/stat: the cores busy during each window,
 less the emulator and this receiver. Bar: realtime factor >= 0.98 at 200 vehicles on <= 1 core with every stream
 delivered (goal: the same at 500). The last stdout line is one JSON object:
 {"vehicles": {"N": {"realtime_factor": ..., "cpu_cores": ..., ...}}, "baseline": {...}, "machine": {...}}."""
@@ -38,7 +39,7 @@ STREAM_NAMES = {30: "ATTITUDE", 32: "LOCAL_POSITION_NED", 33: "GLOBAL_POSITION_I
 EXPECTED_PER_VEHICLE = sum(STREAM_HZ.values())
 # A stream is judged when each vehicle owes at least this many messages in the window: all vehicles' phases lie
 # within one 50 Hz tick, so a slow stream's count moves by one message per vehicle at the window's edges
-MIN_EXPECTED_PER_VEHICLE = 20
+MIN_EXPECTED_PER_VEHICLE = 40
 BAR_VEHICLES, BAR_CORES, BAR_RTF, BAR_DELIVERED = 200, 1.0, 0.98, 0.97
 GOAL_VEHICLES = 500
 

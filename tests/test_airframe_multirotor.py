@@ -93,14 +93,23 @@ def test_tilt_limits_the_acceleration_and_shows_in_the_attitude(make):
     enter_setpoint_mode(c, "px4", mask=VEL_YAWRATE, vn=0.0)
     st = emu.vehicle_state(0)
     forward_n, forward_e = math.sin(st["psi"]), math.cos(st["psi"])  # along the nose
-    c.stream(0.05, mask=VEL_YAWRATE, vn=18.0 * forward_n, ve=18.0 * forward_e)  # under way: the last telemetry
-    a = sample(c)  # read is fresh, and 18 m/s is seconds away at the limit
-    att = c.recv(("ATTITUDE",))
-    b = sample(c)
+    sp = dict(mask=VEL_YAWRATE, vn=20.0 * forward_n, ve=20.0 * forward_e)
+    samples, pitches = [], []
+    end = time.monotonic() + 3.0
+    while time.monotonic() < end and (not samples or samples[-1][3] < 15.0):
+        c.setpoint(**sp)
+        m = c.recv(("LOCAL_POSITION_NED", "ATTITUDE"))
+        if m.get_type() == "ATTITUDE":  # with the speed it was sent at (the latest position sample's)
+            pitches.append((samples[-1][3] if samples else 0.0, m.pitch, m.roll))
+        else:
+            samples.append((m.time_boot_ms / 1000.0, 0.0, 0.0, math.hypot(m.vx, m.vy)))
+    rates = [(b[3] - a[3]) / (b[0] - a[0]) for a, b in zip(samples, samples[1:])
+             if b[0] > a[0] and 1.0 < a[3] and b[3] < 12.0]  # well inside the saturated part of the step
     limit = 9.80665 * math.tan(math.radians(30.0))
-    assert 0.0 < b[0] - a[0] and (b[3] - a[3]) / (b[0] - a[0]) == pytest.approx(limit, rel=0.02)
-    assert math.degrees(att.pitch) == pytest.approx(-30.0, abs=0.5)  # nose down, at the limit
-    assert abs(att.roll) < 0.01
+    assert len(rates) >= 3 and max(rates) == pytest.approx(limit, rel=0.02) and min(rates) > 0.9 * limit
+    during = [(pitch, roll) for v, pitch, roll in pitches if 1.0 < v < 12.0]
+    assert during and all(math.degrees(p) == pytest.approx(-30.0, abs=0.5) for p, _ in during)  # nose down at the limit
+    assert all(abs(r) < 0.01 for _, r in during)
     c.close()
 
 

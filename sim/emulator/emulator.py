@@ -43,7 +43,6 @@ HEARTBEAT_PERIOD_S = 1.0  # wall time: MAVSDK times a system out after 3 s of wa
 SIGNING_REFRESH_S = 1.0
 CLAMP_TOLERANCE = 1e-3  # m/s, rad/s: a setpoint this close to a limit is on it (float32 on the wire)
 MAX_EPISODE_STEPS = 1_000_000
-CATCHUP_PASSES = 2  # stream passes per wake: one, and one more for what a late wake owes
 
 # Messages that carry target_system / target_component; others are for everyone.
 _TARGETED = {"COMMAND_LONG", "COMMAND_INT", "SET_POSITION_TARGET_LOCAL_NED", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
@@ -537,15 +536,9 @@ class Emulator:
 
     def _service(self, now_wall: float) -> None:
         beat = now_wall >= self._next_heartbeat
-        if beat:
+        if beat:  # streams go out at the physics tick they are due (run()); heartbeats at their wall-clock beat
             self._next_heartbeat = max(self._next_heartbeat + HEARTBEAT_PERIOD_S, now_wall - HEARTBEAT_PERIOD_S)
-        for p in range(CATCHUP_PASSES):
-            # a wake that came late (a busy machine) owes a stream two messages: a second pass sends the second, so
-            # a rate equal to the tick rate does not lose a message for every late wake
-            due = self.schedule.due(self.emu_time)
-            if p and not due.any():
-                break
-            self._send_streams(due, beat and p == 0)
+            self._send_streams(np.zeros((self.n, len(self.schedule.names)), dtype=bool), True)
         for sess in self.sessions:
             if beat:
                 sess.vehicle.state_changed = False
@@ -607,6 +600,9 @@ class Emulator:
                 while self.emu_time + tick <= target + 1e-9 and ticks < MAX_CATCHUP_TICKS:
                     self._physics(tick, now)
                     ticks += 1
+                    # the streams due at this tick, with this tick's state: a wake that came late (a busy machine)
+                    # sends every message it owes, each as it would have been, in the datagram of this wake
+                    self._send_streams(self.schedule.due(self.emu_time), False)
                 if target - self.emu_time > SLIP_AFTER_S * speed:  # overloaded: drop time rather than burst
                     self.slipped_s += (target - self.emu_time) / speed
                     wall_anchor, emu_anchor = now, self.emu_time
