@@ -330,3 +330,15 @@ def test_flying_start_puts_every_vehicle_at_its_spawn_state(make):
     for rec, (x, y, v, psi) in zip(first["vehicles"], spawn):
         assert (rec["x"], rec["y"], rec["psi"]) == pytest.approx((x, y, psi), abs=1e-9)
         assert rec["v"] == pytest.approx(v, abs=1e-9) and v > 10.0 - 1e-9
+
+
+def test_setpoints_that_are_not_emulated_are_counted_and_said_once(make):
+    emu = make(flavour="px4", vehicles=1)
+    c = Client(port_of(emu))
+    before = emu.counters()["rejected"]
+    for _ in range(3):
+        c.m.mav.set_position_target_global_int_send(0, 1, 1, 6, 3576, 473977420, 85455940, 20.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    c.idle(0.3)
+    assert emu.counters()["rejected"] - before == 3
+    assert sum(t == "SET_POSITION_TARGET_GLOBAL_INT is not emulated" for t in c.texts) == 1
+    c.close()

@@ -47,7 +47,8 @@ MAX_EPISODE_STEPS = 1_000_000
 # Messages that carry target_system / target_component; others are for everyone.
 _TARGETED = {"COMMAND_LONG", "COMMAND_INT", "SET_POSITION_TARGET_LOCAL_NED", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
              "PARAM_SET", "REQUEST_DATA_STREAM", "MISSION_REQUEST_LIST", "MISSION_COUNT", "MISSION_ITEM", "MISSION_ITEM_INT",
-             "MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT", "MISSION_ACK"}
+             "MISSION_REQUEST", "MISSION_REQUEST_INT", "MISSION_CLEAR_ALL", "MISSION_SET_CURRENT", "MISSION_ACK",
+             "SET_POSITION_TARGET_GLOBAL_INT", "SET_ATTITUDE_TARGET"}
 
 
 @dataclass
@@ -442,6 +443,9 @@ class Emulator:
             self._ack(link, mavlink.MAV_CMD_DO_SET_MODE, handle_set_mode(sess, m), src_sys, src_comp)
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             self._setpoint(sess, link, m)
+        elif kind in ("SET_POSITION_TARGET_GLOBAL_INT", "SET_ATTITUDE_TARGET"):
+            link.counters.rejected += 1  # not emulated: counted, and said once, rather than ignored in silence
+            veh.note_unsupported(f"{kind} is not emulated")
         elif kind == "PARAM_REQUEST_LIST":
             param_request_list(link, veh.params)
         elif kind == "PARAM_REQUEST_READ":

@@ -54,6 +54,7 @@ class Vehicle:
     rtl_altitude: float = 0.0
     setpoints_clamped: int = 0  # setpoints flown other than they were asked (speed range, below the ground)
     clamp_reason: str | None = None  # the clamp last announced; a new kind of clamp is announced again
+    unsupported_said: set[str] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         self.mode = self.mode or self.flavour.initial_mode
@@ -213,6 +214,12 @@ class Vehicle:
             self.climbing_to = None
             self.altitude_target = self.altitude
             self.state_changed = True
+
+    def note_unsupported(self, what: str) -> None:
+        """Say once per kind that a message is not emulated."""
+        if what not in self.unsupported_said:
+            self.unsupported_said.add(what)
+            self.say(SEV_WARNING, what)
 
     def note_setpoint(self, clamp: str | None) -> None:
         """Record whether the latest setpoint was clamped; a new kind of clamp is announced once (STATUSTEXT)."""
