@@ -131,7 +131,7 @@ def default_params(flavour: str, sysid: int, limits: RoleLimits, altitude: float
             Param("MPC_Z_VEL_MAX_UP", 3.0, low=0.5, high=8.0),
             Param("MPC_Z_VEL_MAX_DN", 1.5, low=0.5, high=4.0),
             Param("MPC_XY_CRUISE", 5.0, low=1.0, high=limits.v_max),
-            Param("MPC_TILTMAX_AIR", tilt, low=20.0, high=89.0),
+            Param("MPC_TILTMAX_AIR", tilt, low=5.0, high=85.0),  # the range --tilt-max takes
             Param("RTL_RETURN_ALT", 60.0, low=0.0, high=500.0),
             Param("NAV_ACC_RAD", 2.0, low=0.05, high=200.0),
         ] + sim_params(airframe, limits), bytewise=True)
@@ -148,7 +148,7 @@ def default_params(flavour: str, sysid: int, limits: RoleLimits, altitude: float
         Param("ARMING_CHECK", 1, INT32, low=0, high=1 << 20),
         Param("FENCE_ENABLE", 0, INT32, low=0, high=1),
         Param("WPNAV_SPEED_DN", 150.0, low=10.0, high=500.0),  # cm/s
-        Param("ANGLE_MAX", tilt * 100.0, low=1000.0, high=8000.0),  # cdeg
+        Param("ANGLE_MAX", tilt * 100.0, low=500.0, high=8500.0),  # cdeg, the range --tilt-max takes
         Param("RTL_ALT", 1500.0, low=30.0, high=300000.0),  # cm
         Param("RTL_SPEED", 0.0, low=0.0, high=limits.v_max * 100.0),  # cm/s, 0: WPNAV_SPEED
         Param("WPNAV_RADIUS", 200.0, low=5.0, high=1000.0),  # cm
