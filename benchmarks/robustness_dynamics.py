@@ -10,8 +10,8 @@ Each SITL condition is one swarm-sitl run (emulator + one agent process per vehi
 swarm-eval flies for --seed, so every condition flies the very same spawns. The wind blows from 045 degrees (against
 world5's south-west to north-east missions), steady 3 m/s plus gusts of 1.5 m/s standard deviation per axis with a
 2 s correlation time, seeded per episode by the episode seed. --safety runs the agents' separation filter on both
-sides (swarm-eval --safety, swarm-sitl --safety); off by default, so the figures are the policy's own. Writes OUT/robustness_dynamics.json and .png; the last
-stdout line is the JSON object of the figures."""
+sides (swarm-eval --safety, swarm-sitl --safety); off by default, so the figures are the policy's own. Writes
+OUT/robustness_dynamics.json and .png; the last stdout line is the JSON object of the figures."""
 
 from __future__ import annotations
 

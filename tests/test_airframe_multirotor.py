@@ -12,8 +12,8 @@ import time
 import numpy as np
 import pytest
 from pymavlink import mavutil
-from test_emulator_pymavlink import (PX4_OFFBOARD, VEL_YAWRATE, Client, enter_setpoint_mode, make, port_of,  # noqa: F401
-                                     sample, take_off)
+from test_emulator_pymavlink import (PX4_OFFBOARD, VEL_YAWRATE, Client, enter_setpoint_mode, port_of, sample,
+                                     started_emulators, take_off)
 
 from sim.contract import LEADER, limits_for
 from sim.emulator.wind import WindConfig, WindField
@@ -21,6 +21,11 @@ from sim.emulator.wind import WindConfig, WindField
 POS_HOLD = 0b110111111000 | 1024 | 2048  # x, y, z only (yaw and yaw rate ignored)
 POS_VEL = 0b110111000000  # x, y, z with vx, vy, vz as feed-forward
 MR = {"airframe": "multirotor"}
+
+
+@pytest.fixture
+def make():
+    yield from started_emulators()
 
 
 def fly_until(c: Client, emu, cond, seconds: float, **sp) -> None:

@@ -9,10 +9,15 @@ import time
 
 import pytest
 from pymavlink import mavutil
-from test_emulator_pymavlink import Client, make, port_of  # noqa: F401
+from test_emulator_pymavlink import Client, port_of, started_emulators
 
 M = mavutil.mavlink
 GLOBAL_REL = M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT
+
+
+@pytest.fixture
+def make():
+    yield from started_emulators()
 
 
 def item(seq: int, command: int = M.MAV_CMD_NAV_WAYPOINT, mission_type: int = 0, lat: float = 47.3978,

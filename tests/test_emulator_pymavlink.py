@@ -81,8 +81,9 @@ class Client:
         self.m.close()
 
 
-@pytest.fixture
-def make():
+def started_emulators():
+    """A factory of started emulators (loopback, ephemeral ports, replying to their senders), all stopped at the end;
+    the `make` fixture of this and the other emulator test modules."""
     started = []
 
     def factory(**kw):
@@ -91,9 +92,16 @@ def make():
         started.append(emu)
         return emu
 
-    yield factory
-    for emu in started:
-        emu.stop()
+    try:
+        yield factory
+    finally:
+        for emu in started:
+            emu.stop()
+
+
+@pytest.fixture
+def make():
+    yield from started_emulators()
 
 
 def port_of(emu, i=0):

@@ -110,6 +110,7 @@ class UnicycleFleet:
         self.u_max = [limits_for(int(r)).u_max for r in roles]
         self.wind = wind
         self.tilt = None  # the unicycle reports level flight
+        self._carried = np.zeros(self.n, dtype=bool)  # flying setpoints this tick: the wind carries them
 
     def _control(self, i: int, g: Guidance, x: float, y: float, v: float, psi: float, dt: float):
         """(move, u, omega, enforce the speed floor) of vehicle i."""
@@ -163,13 +164,12 @@ class UnicycleFleet:
         """World ground velocities (n, 2) when some differ from v along psi (wind), else None."""
         if self.wind is None:
             return None
-        carried = getattr(self, "_carried", np.zeros(self.n, bool))
         v, psi = state[:, 2], state[:, 3]
-        return np.stack([v * np.cos(psi), v * np.sin(psi)], axis=1) + np.where(carried[:, None], self.wind.now, 0.0)
+        return np.stack([v * np.cos(psi), v * np.sin(psi)], axis=1) + np.where(self._carried[:, None], self.wind.now, 0.0)
 
     def velocity(self, i: int, state: np.ndarray) -> tuple[float, float] | None:
         """World ground velocity of vehicle i when it differs from v along psi (wind), else None."""
-        if self.wind is None or not getattr(self, "_carried", np.zeros(self.n, bool))[i]:
+        if self.wind is None or not self._carried[i]:
             return None
         v, psi = float(state[i, 2]), float(state[i, 3])
         w = self.wind.now[i]
