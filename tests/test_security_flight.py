@@ -1,19 +1,15 @@
 """The bus attacks replayed against real agents flying the real emulator, with real Zenoh sessions on 127.0.0.1:
-a spoofed leader (as id 99, and as the real leader's id 1 with a huge counter) publishing at 50 Hz leaves the
-follower's distance to its real leader as it is without the spoof; a spoofed mission end (seq 2**62, unsigned,
-signed by a vehicle, signed by a stranger claiming the ground station's id) is ignored and the real ground station
-keeps control; a follower is READY only once it heard its leader, and the launcher's status line says who has not."""
+a spoofed mission end (seq 2**62, unsigned, signed by a vehicle, signed by a stranger claiming the ground station's
+id) is ignored and the real ground station keeps control; a follower is READY only once it heard its leader, and
+the launcher's status line says who has not. (The spoofed leader: test_security_spoof.py.)"""
 
 from __future__ import annotations
 
 import asyncio
-import math
 import socket
-import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -21,14 +17,13 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from sim.emulator import Emulator
 from swarm_bridge.agent import Agent, AgentConfig, State
 from swarm_bridge.auth import BusAuth, Signer
-from swarm_bridge.bus import GroundStation, mission_key, obs_key, zenoh_config
+from swarm_bridge.bus import GroundStation, mission_key, zenoh_config
 from swarm_bridge.keys import GROUND_ID, make_key_dir
 from swarm_bridge.launcher import waiting_for
-from swarm_bridge.payload import Mission, ObsSample, encode_mission, encode_obs
+from swarm_bridge.payload import Mission, encode_mission
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "tests" / "data" / "policy_smoke"
-SHIPPED = ROOT / "policies" / "pretrained" / "acmasac"
 SPEED = 5.0
 
 
@@ -42,10 +37,11 @@ class SignedSwarm:
     """An emulator (thread), a signing ground station as the Zenoh hub, one in-process agent per vehicle."""
 
     def __init__(self, tmp: Path, vehicles: int, world: str = "world5", policy: Path = SMOKE, seed: int = 11,
-                 start: list[int] | None = None, agent_kw: dict | None = None, **emu_kw):
+                 start: list[int] | None = None, agent_kw: dict | None = None, speed: float = SPEED, telemetry_hz: float = 20.0,
+                 **emu_kw):
         self.keys = tmp / f"keys{len(list(tmp.glob('keys*')))}"
         make_key_dir(self.keys, "sec", vehicles)
-        self.emu = Emulator(world=world, vehicles=vehicles, bind_base=0, send_base=None, speed=SPEED, telemetry_hz=20.0,
+        self.emu = Emulator(world=world, vehicles=vehicles, bind_base=0, send_base=None, speed=speed, telemetry_hz=telemetry_hz,
                             seed=seed, **emu_kw).start()
         self.hub = f"tcp/127.0.0.1:{free_tcp_port()}"
         self.gs = GroundStation("sec", listen=[self.hub], auth=BusAuth.from_key_dir(self.keys, GROUND_ID))
@@ -102,76 +98,8 @@ async def swarms(tmp_path):
             await s.close()
 
 
-class Spoofer(threading.Thread):
-    """A stranger on the bus: its own Zenoh session on the hub, putting forged leader samples at 50 Hz (wall)."""
-
-    def __init__(self, hub: str, swarm: str):
-        super().__init__(daemon=True)
-        self.session = zenoh.open(zenoh_config(connect=[hub]))
-        self.swarm = swarm
-        self.stop = threading.Event()
-        self.sent = 0
-        self.as_99 = Signer(99, Ed25519PrivateKey.generate())  # not in the roster
-        self.as_1 = Signer(1, Ed25519PrivateKey.generate())  # the real leader's id, not its key
-        self.as_1._counter = 10**18  # and a huge counter, which used to win the ordering
-
-    def run(self) -> None:
-        seq = 10**6
-        while not self.stop.is_set():
-            seq += 1
-            # a leader far outside the airspace, where the real attack dragged the follower
-            z = np.array([900.0, 900.0, 15.0, 0.0, 500.0, 480.0, 0.0, 60.0, 0.0], np.float32)
-            for uid, signer in ((99, self.as_99), (1, self.as_1)):
-                raw = encode_obs(ObsSample(uid, 0, seq, 1000, z))
-                key = obs_key(self.swarm, uid)
-                self.session.put(key, raw)  # the unsigned attack as it was
-                self.session.put(key, signer.seal(key, raw))  # and signed with a key the roster does not know
-                self.sent += 2
-            time.sleep(0.02)
-
-    def close(self) -> None:
-        self.stop.set()
-        self.join(5)
-        self.session.close()
-
-
-async def fly_pair(swarms, seed: int, spoof: bool) -> tuple[np.ndarray, SignedSwarm, Spoofer | None]:
-    """Follower-to-leader distance per episode step over 15 s of episode time (world1, shipped policy)."""
-    # generous staleness bounds in both runs: a stall of this busy machine must not make one of the two runs hold
-    s = swarms(2, world="world1", policy=SHIPPED, seed=seed, start_at_spawn_state=True,
-               agent_kw={"stale_s": 2.0, "leader_lost_s": 5.0})
-    spoofer = None
-    if spoof:
-        spoofer = Spoofer(s.hub, "sec")
-        spoofer.start()
-    await s.start_mission()
-    await s.wait(lambda: s.emu.episode.step >= 150 or s.emu.episode.finished, 15 / SPEED * 8 + 20, "15 s of episode")
-    if spoofer is not None:
-        spoofer.close()
-    recs = [r for r in s.emu.truth_records if r["step"] <= 150]
-    d = np.array([math.dist((r["vehicles"][0]["x"], r["vehicles"][0]["y"]), (r["vehicles"][1]["x"], r["vehicles"][1]["y"]))
-                  for r in recs])
-    await s.close()  # one swarm at a time on the machine
-    return d, s, spoofer
-
-
-async def test_spoofed_leader_leaves_the_follower_where_it_would_be(swarms):
-    base, _, _ = await fly_pair(swarms, seed=3, spoof=False)
-    spoofed, s, spoofer = await fly_pair(swarms, seed=3, spoof=True)
-    n = min(len(base), len(spoofed))
-    assert n >= 100, (len(base), len(spoofed))  # at least 10 s of episode in both runs
-    gap = np.abs(base[:n] - spoofed[:n])
-    assert gap.max() <= 5.0, f"follower-leader distance moved by up to {gap.max():.1f} m under the spoof"
-    follower = s.agents[1]
-    dropped = follower.bus.counters()["dropped"]
-    assert spoofer.sent >= 200 and dropped.get("unknown_sender", 0) >= 50 and dropped.get("bad_signature", 0) >= 50, dropped
-    assert dropped.get("unsigned", 0) >= 100, dropped
-    assert set(follower.bus.teammates) == {1} and follower.bus.teammates[1].sample.z[0] < 800.0
-    assert follower.status()["bus"]["dropped"].get("unknown_sender", 0) >= 50  # visible in the agent's status too
-
-
 async def test_spoofed_mission_end_is_ignored_and_the_ground_station_keeps_control(swarms):
-    s = swarms(2)
+    s = swarms(2, agent_kw={"stale_s": 5.0, "leader_lost_s": 30.0})  # this is about the mission, not staleness
     captured = []
     spy = zenoh.open(zenoh_config(connect=[s.hub]))
     sub = spy.declare_subscriber(mission_key("sec"), lambda smp: captured.append(smp.payload.to_bytes()))
