@@ -38,7 +38,7 @@ def load_actor(module: torch.nn.Module, graph: Path, role: str) -> None:
     """Copy the weights of an exported actor graph into `module` (a LeaderActor or FollowerActor)."""
     model = onnx.load(str(graph))
     params = dict(module.named_parameters())
-    inits = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    inits = {i.name: numpy_helper.to_array(i).copy() for i in model.graph.initializer}
     loaded = set()
     with torch.no_grad():
         for name, value in inits.items():
