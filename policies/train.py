@@ -29,8 +29,10 @@ from policies.methods import build_learner
 from policies.replay import StageReplay
 from policies.train_config import TrainConfig, build_train_config, check_method_keys, load_train_config
 from sim import rng
+from sim.contract import scale_action, unscale_action
 from sim.env import BatchedSwarmEnv
 from sim.worlds import load_world
+from swarm_bridge.safety import filter_swarm
 
 CHECKPOINT = "checkpoint.pt"
 EPISODE_FIELDS = ("episode", "stage", "world", "updates", "transitions", "success", "fkr", "return", "length", "outcome", "wall_s")
@@ -164,6 +166,13 @@ class Trainer:
             self.tb.close()
 
     # -- the loop ------------------------------------------------------------------------------
+    def _shielded(self, act: np.ndarray) -> np.ndarray:
+        """run.shield: the normalised actions after the onboard separation filter, as the vehicles would fly them."""
+        env = self.env
+        phys = scale_action(act, env.roles)
+        flown = filter_swarm(env.leader, env.followers, env.follower_mask, phys, env.obstacles, env.obstacle_mask).action
+        return unscale_action(flown, env.roles).astype(act.dtype)
+
     def request_stop(self, *_: object) -> None:
         """SIGTERM/SIGINT handler: finish the current update, checkpoint, exit cleanly."""
         self._stop = True
@@ -193,6 +202,8 @@ class Trainer:
                         [np.ones((r.num_envs, 1, 1)), fm[..., None]], axis=1)
                 else:
                     act = self.learner.act(zl, zf, fm)
+                if r.shield:
+                    act = self._shielded(act)
                 res = self.env.step(act)
                 info = res.info
                 self.replay.add(cur.stage, {"zl": zl, "zf": zf, "fm": fm, "al": act[:, 0], "af": act[:, 1:],

@@ -37,6 +37,10 @@ class RunConfig:
     # when the last stage's criteria are met: "stop" the run there (the recipe) or "continue" training on the
     # last world until run.max_updates (a fixed budget, as the method comparison needs; docs/methods.md)
     after_curriculum: str = "stop"
+    # (decision) true: every action, exploration included, flies through the onboard separation filter
+    # (swarm_bridge.safety) before the world sees it, and the replay stores the action as flown ("shielded"
+    # training: episodes are not cut short by collisions the filter would have prevented in flight)
+    shield: bool = False
 
 
 @dataclass

@@ -5,6 +5,7 @@ import csv
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -292,3 +293,25 @@ def test_snapshot_scores_plot_and_missing_scores_error(tmp_path):
     assert png.stat().st_size > 10_000
     from policies.curves import load_snapshot_scores
     assert [r["updates"] for r in load_snapshot_scores(run)] == [100, 200, 300]
+
+
+def test_shielded_training_flies_and_stores_the_filtered_action(tmp_path):
+    """run.shield: what the world steps and what the replay stores is the action after the onboard
+    separation filter, here on a world whose followers start stacked on the leader (the filter must act)."""
+    from policies.train import Trainer
+    from sim.contract import scale_action, unscale_action
+    from swarm_bridge.safety import filter_swarm
+
+    cfg = load_train_config(str(ROOT / "configs" / "train" / "acmasac_finetune_shield.toml"))
+    assert cfg.run.shield
+    cfg.run.num_envs = 4
+    trainer = Trainer(cfg, tmp_path / "run")
+    env = trainer.env
+    env.followers[:, :, :2] = env.leader[:, None, :2] + np.array([4.0, 0.0])  # every follower 4 m from the leader
+    env.followers[:, :, 2:] = env.leader[:, None, 2:]
+    act = np.random.default_rng(0).uniform(-1, 1, (4, 1 + env.max_followers, 2)).astype(np.float32)
+    expect = unscale_action(filter_swarm(env.leader, env.followers, env.follower_mask, scale_action(act, env.roles),
+                                         env.obstacles, env.obstacle_mask).action, env.roles)
+    got = trainer._shielded(act)
+    assert got.dtype == act.dtype and np.allclose(got, expect, atol=1e-6)
+    assert not np.allclose(got, act)  # it did act
