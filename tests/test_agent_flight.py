@@ -100,7 +100,8 @@ async def swarm_factory():
 
 @pytest.mark.parametrize("vehicles,flavour,setpoint", [(2, "px4", "velocity"), (3, "ardupilot", "acceleration")])
 async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_factory, vehicles, flavour, setpoint):
-    s = swarm_factory(vehicles, flavour, setpoint)
+    s = swarm_factory(vehicles, flavour, setpoint, leader_lost_s=3.0, stale_s=1.0)  # flight, not staleness: a stall of
+    # this busy machine (several agents, the emulator and Zenoh in one process) must not make a follower hold
     await s.fly(3.0)
     emu = s.emu
     # every vehicle flew the setpoint mode at the policy's speeds, at its own held altitude
