@@ -83,6 +83,7 @@ def plot_training_rewards(doc: dict, path: str | Path, window: int = 50, methods
         curves = [training_returns(r["folder"]) for r in runs[m]]
         curves = [c for c in curves if len(c["return"]) > 1]
         if not curves:
+            ax.plot([], [], color=color, label=f"{LABELS[m]}: no run with two or more training episodes")
             continue
         end = min(c["transitions"][-1] for c in curves)
         grid = np.linspace(min(c["transitions"][0] for c in curves), end, 300)
