@@ -202,6 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", help="trajectory PNG (one world: this path; several: suffixed per world)")
     ap.add_argument("--metrics-plot", help="bar chart PNG of SR/FKR/SMT with 95%% CIs (default: next to --plot)")
     ap.add_argument("--static-obstacles", action="store_true", help="override obstacle_motion = static")
+    ap.add_argument("--paper-world", action="store_true",
+                    help="the paper's world: vehicle_collision_radius = separation_radius = 0 (docs/safety.md)")
     ap.add_argument("--safety", choices=("on", "off"), default="off",
                     help="run the onboard separation filter on every vehicle (as swarm-sitl --safety on does)")
     args = ap.parse_args(argv)
@@ -215,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"cannot load policy {args.policy}: {_one_line(exc)}")
     worlds = [w for w in args.world.split(",") if w]
     overrides = {"obstacle_motion": "static"} if args.static_obstacles else {}
+    if args.paper_world:
+        overrides |= {"vehicle_collision_radius": 0.0, "separation_radius": 0.0}
     results: dict[str, dict[str, Any]] = {}
     trajectories: dict[str, list] = {}
     for w in worlds:
