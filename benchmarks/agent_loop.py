@@ -149,6 +149,7 @@ def main() -> None:
     head = next((c for c in cases if c["rate_hz"] == 10.0 and c["signed"]), cases[0])
     print(json.dumps({"p50_ms": round(head["p50_ms"], 3), "p99_ms": round(head["p99_ms"], 3), "signed": head["signed"],
                       "signing_us": costs, "vehicles": head["vehicles"], "rate_hz": head["rate_hz"], "bar_p99_ms": 5.0,
+                      "safety_filter": "on",  # every swarm-agent runs its separation filter by default ([safety] enabled)
                       "passes": head["p99_ms"] < 5.0, "load_avg_1min": round(load[0], 2),
                       "cpus": os.cpu_count(), "cases": cases}))
 
