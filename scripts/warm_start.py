@@ -24,6 +24,7 @@ from onnx import numpy_helper
 
 from policies.train import Trainer
 from policies.train_config import load_train_config
+from sim.contract import obs_dim
 from sim.policy_runtime import OnnxSwarmPolicy
 
 # anonymous MatMul operands, in the order the exporter wrote them: (parameter, transposed)
@@ -74,7 +75,7 @@ def check_against_graphs(learner, policy_dir: Path, profile: str, samples: int =
 
     onnx_policy = OnnxSwarmPolicy(policy_dir)
     rng = np.random.default_rng(0)
-    F, D = 5, (9 if profile == "extended" else 7)
+    F, D = 5, obs_dim(profile)
 
     def z(*shape):
         out = np.zeros(shape + (D,), np.float32)
