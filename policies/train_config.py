@@ -63,6 +63,7 @@ CRITIC_TRANSFERS = ("reinit", "keep")
 AFTER_CURRICULUM = ("stop", "continue")
 _POSITIVE = {"num_envs", "updates_per_step", "batch_size", "window", "threads", "replay_capacity"}
 _UNIT = {"gamma", "tau", "sr_threshold", "fkr_threshold", "rho_base", "rho_decay", "rho_min", "exploration_noise"}
+_NONNEGATIVE = {"bc_coef"}
 
 
 def _coerce(source: str, table: str, key: str, default: Any, value: Any) -> Any:
@@ -80,6 +81,8 @@ def _coerce(source: str, table: str, key: str, default: Any, value: Any) -> Any:
             raise ConfigError(f"{where}: expected a finite number, got {value!r}")
         if key in _UNIT and not 0.0 <= value <= 1.0:
             raise ConfigError(f"{where}: expected a number in [0, 1], got {value!r}")
+        if key in _NONNEGATIVE and value < 0:
+            raise ConfigError(f"{where}: expected a number >= 0, got {value!r}")
         return float(value)
     if isinstance(default, str):
         if not isinstance(value, str):

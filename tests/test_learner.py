@@ -363,3 +363,40 @@ def test_follower_forward_and_forward_single_agree(profile):
                 ok = fm[:, i]
                 assert torch.allclose(mu[ok], mu_all[ok, i], atol=1e-5), (i, lead_ok)
                 assert torch.allclose(ls[ok], ls_all[ok, i], atol=1e-5), (i, lead_ok)
+
+
+def test_bc_term_pulls_the_mean_actions_to_the_replayed_ones():
+    """sac.bc_coef > 0: a few updates on one batch whose replayed actions are a fixed target bring both actors'
+    mean actions closer to it (the TD3+BC anchor of shielded fine-tuning); with bc_coef = 0 the same updates
+    do not get there."""
+    rng = np.random.default_rng(2)
+    zl, zf, fm, _, _ = (t.numpy() for t in observations(256, MAXF, D, seed=6))
+    al, af = np.tile([0.8, -0.6], (256, 1)), np.tile([-0.7, 0.5], (256, MAXF, 1)) * fm[..., None]
+    rep = StageReplay(1, 256, MAXF, D)
+    rep.add(1, {"zl": zl, "zf": zf, "fm": fm, "al": al, "af": af, "rl": rng.normal(0, 50, 256),
+                "rf": rng.normal(0, 50, (256, MAXF)) * fm, "nzl": zl + 1, "nzf": zf + 1, "nfm": fm,
+                "term": np.zeros(256, np.float32)})
+    batch = rep.sample(1, 256, MAXF)
+
+    def gap(m):
+        a = m.act(zl, zf, fm, deterministic=True)
+        return (np.abs(a[:, 0] - al).mean(), np.abs(a[:, 1:] - af)[fm].mean())
+
+    gaps = {}
+    for coef in (0.0, 5.0):
+        torch.manual_seed(0)
+        m = ACMASAC(SACConfig(profile="paper", batch_size=256, lr_actor=1e-3, bc_coef=coef))
+        start = gap(m)
+        for _ in range(60):
+            m.update(batch)
+        gaps[coef] = (start, gap(m))
+    (start_l, start_f), (end_l, end_f) = gaps[5.0]
+    assert end_l < 0.3 * start_l and end_f < 0.3 * start_f
+    assert gaps[0.0][1][0] > 2 * end_l and gaps[0.0][1][1] > 2 * end_f
+
+
+def test_bc_coef_must_not_be_negative():
+    from policies.train_config import ConfigError, build_train_config
+
+    with pytest.raises(ConfigError, match="sac.bc_coef.*>= 0"):
+        build_train_config({"sac": {"bc_coef": -0.1}})
