@@ -19,9 +19,9 @@ from sim.contract import (
     FOLLOWER, LEADER, follower_observation, leader_observation, nearest_obstacle_distance, obstacle_geometry, scale_action,
     sensor_reading, step_dynamics,
 )
-from sim.events import TRUNCATED, step_events
-from sim.rewards import follower_reward, leader_reward
+from sim.events import TRUNCATED
 from sim.scenario import Scenario, move_obstacles, spawn
+from sim.scoring import EpisodeTotals, score_step
 from sim.worlds import WorldConfig, load_world
 
 _NOISE_STREAM = 7  # rng stream id of observation noise (spawns use others, see sim.scenario)
@@ -63,7 +63,7 @@ class BatchedSwarmEnv:
         self.slot_seed = np.zeros(E, np.uint64)
         self.episode_index = np.zeros(E, np.uint64)
         self.episode_seed = np.zeros(E, np.uint64)
-        self._acc: dict[str, np.ndarray] = {}
+        self.totals = EpisodeTotals(E, F)  # the running totals of every slot's episode (sim.scoring)
         # Each slot's next episode, drawn ahead (see _start); valid where _next_ok.
         # Masks change only when episodes start; cache what the step would otherwise rebuild.
         self._all_followers = self._all_obstacles = False
@@ -134,13 +134,7 @@ class BatchedSwarmEnv:
                 self._next_ok[ahead] = True
                 self._next_index[ahead] = index[late.size:]
         self.t[idx] = 0
-        E, F = self.num_envs, self.max_followers
-        if not self._acc:
-            self._acc = {"return_leader": np.zeros(E), "return_followers": np.zeros((E, F)),
-                         "formation_steps": np.zeros(E), "follower_formation_steps": np.zeros((E, F)),
-                         "min_separation": np.full(E, np.inf), "path_length": np.zeros(E)}
-        for k, v in self._acc.items():
-            v[idx] = np.inf if k == "min_separation" else 0.0
+        self.totals.restart(idx)
 
     def _install(self, idx: np.ndarray, ep: dict[str, np.ndarray]) -> None:
         """Make the drawn episodes `ep` the current ones of slots idx."""
@@ -202,33 +196,21 @@ class BatchedSwarmEnv:
         new = step_dynamics(both, scale_action(actions, self.roles), self.roles)
         if not self._all_followers:
             new[:, 1:] = np.where(self.follower_mask[..., None], new[:, 1:], self.followers)  # padding never moves
-        self._acc["path_length"] += np.hypot(new[:, 0, 0] - both[:, 0, 0], new[:, 0, 1] - both[:, 0, 1])
         self.leader, self.followers = new[:, 0], new[:, 1:]
         self.obstacles, self.obstacle_vel = move_obstacles(self.world, self.obstacles, self.obstacle_vel)
         self.t += 1
 
         geometry = self._geometry()
-        w = self.world
-        ev = step_events(self.leader, self.followers, self.follower_mask, self.goal, self.obstacles, self.obstacle_mask, geometry[0],
-                         prev_leader=both[:, 0], prev_followers=both[:, 1:], vehicle_collision_radius=w.vehicle_collision_radius,
-                         separation_radius=w.separation_radius)
-        r_l = leader_reward(self.leader, self.followers, self.follower_mask, ev, self.world.leader_speed_match)
-        r_f = follower_reward(self.leader, self.followers, self.follower_mask, ev)
+        score = score_step(self.world, self.leader, self.followers, self.follower_mask, self.goal, self.obstacles,
+                           self.obstacle_mask, prev_leader=both[:, 0], prev_followers=both[:, 1:], d_obs=geometry[0])
+        ev, r_l, r_f = score.events, score.reward_leader, score.reward_followers
         terminated = ev.terminated
         truncated = (self.t >= self.world.episode_steps) & ~terminated
         outcome = np.where(truncated, TRUNCATED, ev.outcome)
-
-        acc = self._acc
-        acc["return_leader"] += r_l
-        acc["return_followers"] += r_f
-        all_in = ev.in_formation.all(axis=-1)
-        acc["formation_steps"] += all_in
-        acc["follower_formation_steps"] += ev.in_formation & self.follower_mask
-        acc["min_separation"] = np.minimum(acc["min_separation"], ev.min_pair_distance)
+        all_in = self.totals.add(score, self.follower_mask, both[:, 0], self.leader)
 
         final_l, final_f, _ = self._observe(geometry)
         done = terminated | truncated
-        n_f = np.maximum(self.follower_mask.sum(-1), 1)
         info: dict[str, Any] = {
             "final_obs_leader": final_l, "final_obs_followers": final_f, "done": done, "outcome": outcome,
             "in_formation": all_in, "d_goal": ev.d_goal, "episode_seed": self.episode_seed.copy(),
@@ -237,13 +219,7 @@ class BatchedSwarmEnv:
             length = self.t.astype(np.float64)
             info["episode"] = {
                 "done": done, "outcome": outcome.copy(), "length": length.copy(), "success": outcome == 1,
-                "return_leader": acc["return_leader"].copy(),
-                "return_followers": acc["return_followers"].sum(-1) / n_f,
-                "return_total": acc["return_leader"] + acc["return_followers"].sum(-1),
-                "fkr": acc["formation_steps"] / length,
-                "fkr_per_follower": (acc["follower_formation_steps"].sum(-1) / n_f) / length,
-                "min_separation": acc["min_separation"].copy(), "path_length": acc["path_length"].copy(),
-                "seed": self.episode_seed.copy(),
+                **self.totals.summary(length, self.follower_mask), "seed": self.episode_seed.copy(),
             }
         z_l, z_f, fm = final_l, final_f, self.follower_mask.copy()
         if self.autoreset and done.any():
@@ -270,14 +246,15 @@ class BatchedSwarmEnv:
 
     def state_dict(self) -> dict[str, Any]:
         """Every array that defines where the batch stands, copied."""
-        return {k: getattr(self, k).copy() for k in self._STATE_KEYS} | {"_acc": {k: v.copy() for k, v in self._acc.items()}}
+        # "_acc": the episode totals' arrays under the key checkpoints have always used
+        return {k: getattr(self, k).copy() for k in self._STATE_KEYS} | {"_acc": self.totals.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         for k in self._STATE_KEYS:
             if state[k].shape != getattr(self, k).shape:
                 raise ValueError(f"env state '{k}' has shape {state[k].shape}, expected {getattr(self, k).shape}")
             setattr(self, k, state[k].copy())
-        self._acc = {k: v.copy() for k, v in state["_acc"].items()}
+        self.totals.load_state_dict(state["_acc"])
         # derived caches: recomputed, and episodes drawn ahead are dropped (they are redrawn
         # identically from (slot seed, episode index) when needed)
         self._all_followers = bool(self.follower_mask.all())

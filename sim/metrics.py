@@ -1,8 +1,8 @@
 """Episode metrics (docs/world.md, Metrics): per-episode records, scoring a trajectory, and summaries.
 
 One definition serves the simulator (records from `info["episode"]`), the SITL launcher (records
-scored from an emulator log with `score_trajectory`, which repeats the env's own accounting step by
-step through sim.events) and evaluation reports (`summarize`, with 95% confidence intervals)."""
+scored from an emulator log with `score_trajectory`, which folds the log through the env's own
+per-episode totals, sim.scoring) and evaluation reports (`summarize`, with 95% confidence intervals)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
-from sim.events import OUTCOME_NAMES, RUNNING, SUCCESS, TRUNCATED, step_events
-from sim.rewards import follower_reward, leader_reward
+from sim.events import OUTCOME_NAMES, RUNNING, SUCCESS, TRUNCATED
+from sim.scoring import fold_trajectory
 from sim.worlds import WorldConfig
 
 Z_95 = 1.959963984540054  # two-sided 95% normal quantile
@@ -139,35 +139,18 @@ def score_trajectory(
     om = np.ones(obstacles.shape[1], bool) if obstacle_mask is None else np.asarray(obstacle_mask, dtype=bool)
     goal = np.broadcast_to(np.asarray(goal, dtype=np.float64), (T + 1, 2))
 
-    post = slice(1, None)  # the env evaluates events on the state after each step
-    fm_t = np.broadcast_to(fm, (T, fm.size))
-    w = world if world is not None else WorldConfig()
-    ev = step_events(leader[post], followers[post], fm_t, goal[post], obstacles[post], np.broadcast_to(om, (T, om.size)),
-                     prev_leader=leader[:-1], prev_followers=followers[:-1],
-                     vehicle_collision_radius=w.vehicle_collision_radius, separation_radius=w.separation_radius)
-    r_l = leader_reward(leader[post], followers[post], fm_t, ev, w.leader_speed_match)
-    r_f = follower_reward(leader[post], followers[post], fm_t, ev)
-    n_f = max(int(fm.sum()), 1)
-    # cumsum adds in step order, like the env's running accumulators (np.sum would pair them up)
-    formation_steps = np.cumsum(ev.in_formation.all(axis=-1).astype(np.float64))[-1]
-    follower_steps = np.cumsum((ev.in_formation & fm).astype(np.float64), axis=0)[-1]
-    path = np.cumsum(np.hypot(leader[1:, 0] - leader[:-1, 0], leader[1:, 1] - leader[:-1, 1]))[-1]
-
-    min_sep = float(np.minimum.accumulate(ev.min_pair_distance)[-1])
-
+    s, totals = fold_trajectory(world if world is not None else WorldConfig(), leader, followers, fm, goal, obstacles, om)
     if outcome is None:
-        outcome = int(ev.outcome[-1])
+        outcome = int(s.events.outcome[-1])
         outcome = TRUNCATED if outcome == RUNNING else outcome
     elif isinstance(outcome, str):
         if outcome not in OUTCOME_NAMES:
             raise ValueError(f"unknown outcome {outcome!r}: expected one of {OUTCOME_NAMES}")
         outcome = OUTCOME_NAMES.index(outcome)
-    length = float(T)
     return EpisodeRecord(
-        outcome=int(outcome), length=T, fkr=float(formation_steps / length),
-        fkr_per_follower=float((follower_steps.sum() / n_f) / length), min_separation=min_sep,
-        path_length=float(path), return_leader=float(np.cumsum(r_l)[-1]),
-        return_followers=float(np.cumsum(r_f, axis=0)[-1].sum() / n_f), seed=seed)
+        outcome=int(outcome), length=T, fkr=totals["fkr"], fkr_per_follower=totals["fkr_per_follower"],
+        min_separation=totals["min_separation"], path_length=totals["path_length"], return_leader=totals["return_leader"],
+        return_followers=totals["return_followers"], seed=seed)
 
 
 # ---------------------------------------------------------------------------------------------

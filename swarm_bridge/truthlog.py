@@ -15,7 +15,7 @@ import numpy as np
 
 from sim.events import OUTCOME_NAMES, RUNNING
 from sim.metrics import EpisodeRecord, score_trajectory
-from sim.worlds import WorldConfig
+from sim.worlds import WorldConfig, build_world
 
 
 @dataclass
@@ -78,9 +78,15 @@ class TruthLog:
         return {"leader": veh[:, 0], "followers": veh[:, 1:], "follower_mask": np.ones(veh.shape[1] - 1, bool),
                 "goal": np.asarray(steps[0]["goal"], dtype=np.float64), "obstacles": obstacles}
 
+    def world(self) -> WorldConfig | None:
+        """The world the emulator flew, from the header's `world_config`; None without one (an older log)."""
+        doc = (self.header or {}).get("world_config")
+        return build_world(doc, source=f"{self.path} (header)") if isinstance(doc, dict) else None
+
     def score(self, seed: int = -1, world: WorldConfig | None = None) -> EpisodeRecord:
         """The episode's record, scored exactly as the simulator accounts for it (sim.metrics.score_trajectory)
-        under the world it flew in."""
+        under the world it flew in: `world`, else the header's, else the default world."""
+        world = world if world is not None else self.world()
         a = self.arrays()
         outcome = OUTCOME_NAMES[self.outcome] if self.finished else None  # None: derive (TRUNCATED if still running)
         return score_trajectory(a["leader"], a["followers"], a["follower_mask"], a["goal"], a["obstacles"],

@@ -44,7 +44,7 @@ def fly(env, policy, steps, safety=True):
         r = env.step(unscale_action(act, env.roles))
         if r.info["done"][0]:
             break
-    return float(env._acc["min_separation"][0]), stats
+    return float(env.totals.arrays["min_separation"][0]), stats
 
 
 def pursue(state, target, lim):

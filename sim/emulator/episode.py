@@ -13,8 +13,9 @@ from typing import Any, Callable, TextIO
 import numpy as np
 
 from sim.contract import DT
-from sim.events import OUTCOME_NAMES, RUNNING, TRUNCATED, step_events
+from sim.events import OUTCOME_NAMES, RUNNING, TRUNCATED
 from sim.scenario import move_obstacles
+from sim.scoring import EpisodeTotals, score_step
 from sim.worlds import WorldConfig
 
 
@@ -56,6 +57,8 @@ class Episode:
     _prev_out: np.ndarray | None = None
     _prev_states: np.ndarray | None = None  # vehicle states at the last evaluation: pairs are checked along the step
     _prev_vcol: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    totals: EpisodeTotals | None = None  # the episode's running totals (sim.scoring), from the first evaluation on
+    scored_steps: int = 0  # steps added to `totals`: every evaluation after the first
 
     def open_log(self, header: dict[str, Any]) -> None:
         """Start the JSON-lines log with its header (goal, obstacles, spawn: what the launcher needs)."""
@@ -91,15 +94,23 @@ class Episode:
 
     def evaluate(self, emu_time: float, states: np.ndarray,
                  truths: list[VehicleTruth]) -> tuple[dict[str, Any], list[tuple[int | None, str]]]:
-        """Evaluate step_events on the current state, append the record, and return it with announcements:
+        """Score the current state (events, rewards, totals), append the record, and return it with announcements:
         (vehicle index, text) for collision / geofence edges, (None, text) for the episode end (every vehicle)."""
-        lead, fol = states[0], states[1:]
+        states = np.asarray(states, dtype=np.float64)
         prev = self._prev_states if self._prev_states is not None else states
         w = self.world
-        ev = step_events(lead, fol, np.ones(len(fol), dtype=bool), self.goal, self.obstacles, self.obstacle_mask,
-                         prev_leader=prev[0], prev_followers=prev[1:], vehicle_collision_radius=w.vehicle_collision_radius,
-                         separation_radius=w.separation_radius)
-        self._prev_states = np.array(states, dtype=np.float64)
+        n_f = len(states) - 1
+        fm = np.ones((1, n_f), dtype=bool)
+        # a batch of one episode, as the simulator scores it (sim.scoring): events, rewards, running totals
+        score = score_step(w, states[None, 0], states[None, 1:], fm, self.goal[None], self.obstacles[None], self.obstacle_mask[None],
+                           prev_leader=prev[None, 0], prev_followers=prev[None, 1:])
+        if self.totals is None:
+            self.totals = EpisodeTotals(1, n_f)
+        elif self.step >= 1:  # step 0 is the start state (the simulator's spawn row): no step led to it
+            self.totals.add(score, fm, prev[None, 0], states[None, 0])
+            self.scored_steps += 1
+        ev = _first(score.events)
+        self._prev_states = states.copy()
         outcome = int(ev.outcome)
         if outcome == RUNNING and self.step >= self.episode_steps:
             outcome = TRUNCATED
@@ -124,6 +135,8 @@ class Episode:
             "obstacles": self.active_obstacles().tolist(), "outcome": outcome, "outcome_name": OUTCOME_NAMES[outcome],
             "d_goal": float(ev.d_goal), "min_pair_distance": float(ev.min_pair_distance),
         }
+        if outcome != RUNNING:
+            record["score"] = self.score()
         self.records.append(record)
         self._write(record)
         if self.on_record is not None:
@@ -134,3 +147,16 @@ class Episode:
         self.step += 1
         self._next_step_time += DT
         return record, texts
+
+    def score(self) -> dict[str, float]:
+        """The metrics of the steps evaluated so far (sim.scoring.EpisodeTotals.summary), as floats: what
+        sim.metrics.score_trajectory finds in the truth log, computed while the episode flies."""
+        if self.totals is None or self.scored_steps == 0:
+            return {}
+        fm = np.ones((1, self.totals.arrays["return_followers"].shape[1]), dtype=bool)
+        return {k: float(v[0]) for k, v in self.totals.summary(np.array([float(self.scored_steps)]), fm).items()}
+
+
+def _first(ev):
+    """The only episode of a batch of one, as scalars and (F,) arrays."""
+    return type(ev)(**{k: np.asarray(getattr(ev, k))[0] for k in ev.__dataclass_fields__})
