@@ -47,7 +47,7 @@ def leader_reward(leader: np.ndarray, followers: np.ndarray, follower_mask: np.n
     x, y = leader[..., 0], leader[..., 1]
     d_b = np.minimum(np.minimum(x, AIRSPACE_X - x), np.minimum(y, AIRSPACE_Y - y))
     r_e = np.where(d_b < BOUNDARY_MARGIN, BOUNDARY_PENALTY, 0.0)
-    max_d = np.max(np.where(fm, ev.d_leader, 0.0), axis=-1)
+    max_d = np.max(np.where(fm, ev.d_leader, 0.0), axis=-1, initial=0.0)  # initial: a leader flying alone
     r_f1 = np.where(max_d > FORMATION_RADIUS, FORMATION_SPREAD_COEF * max_d, 0.0)
     matched = (np.abs(leader[..., None, 2] - followers[..., 2]) < SPEED_MATCH_TOL) & fm
     r_s1 = LEADER_SPEED_MATCH * matched.sum(axis=-1)
