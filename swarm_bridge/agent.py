@@ -77,6 +77,7 @@ class AgentConfig:
     zenoh_multicast: bool = False
     rate_hz: float = 1.0 / DT  # control ticks per second of vehicle time
     setpoint: str = "velocity"  # or "acceleration"
+    tracking_tau: float = 0.0  # s: the vehicle's velocity-loop time constant the setpoints compensate; 0: none
     altitude: float | None = None  # m above home to take off to; None: the flight controller's default
     on_end: str = "hold"  # or "land"
     stale_s: float = 0.5  # vehicle time: a teammate older than this is masked
@@ -107,6 +108,8 @@ class AgentConfig:
             raise ValueError(f"on_end must be 'hold' or 'land', got {self.on_end!r}")
         if not 1.0 <= self.rate_hz <= 100.0:
             raise ValueError(f"rate_hz must be in [1, 100], got {self.rate_hz}")
+        if not 0.0 <= self.tracking_tau <= 5.0:
+            raise ValueError(f"tracking_tau must be in [0, 5] s, got {self.tracking_tau}")
         if not 0 <= self.uav_id <= 65535:
             raise ValueError(f"uav_id must be in [0, 65535], got {self.uav_id}")
         for name in ("stale_s", "leader_lost_s", "sensor_stale_s", "link_timeout_s", "prestream_s"):
@@ -494,7 +497,8 @@ class Agent:
             action = self._separate(action, now)
         try:
             sp = to_setpoint(self.cfg.setpoint, st.v, st.psi, float(action[0]), float(action[1]), self.role,
-                             st.altitude, self.altitude_target)
+                             st.altitude, self.altitude_target, tracking_tau=self.cfg.tracking_tau,
+                             velocity_ne=st.velocity_ne)
         except ActionRefused as exc:
             self._failsafe(f"policy output refused: {exc}")
             return

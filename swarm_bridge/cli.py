@@ -46,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rate-hz", type=float, default=None, help="control ticks per second of vehicle time (default 10)")
     p.add_argument("--setpoint", choices=("velocity", "acceleration"), default=None,
                    help="velocity + yaw rate (type_mask 1479, default) or acceleration + yaw rate (1087)")
+    p.add_argument("--tracking-tau", type=float, default=None, metavar="S",
+                   help="the vehicle's velocity-loop time constant, s, that velocity setpoints compensate (default 0: none)")
     p.add_argument("--altitude", type=float, default=None, help="takeoff altitude above home, m (default: the FC's)")
     p.add_argument("--on-end", choices=("hold", "land"), default=None, help="what to do when the mission ends")
     p.add_argument("--stale-s", type=float, default=None, help="mask a teammate older than this (vehicle time)")
@@ -71,7 +73,8 @@ def config_from_args(a: argparse.Namespace) -> AgentConfig:
     swarm = a.swarm
     if a.keys and swarm is None and "swarm" not in kw:
         swarm = load_roster(a.keys).swarm
-    flags = {"swarm": swarm, "rate_hz": a.rate_hz, "setpoint": a.setpoint, "altitude": a.altitude, "on_end": a.on_end,
+    flags = {"swarm": swarm, "rate_hz": a.rate_hz, "setpoint": a.setpoint, "tracking_tau": a.tracking_tau,
+             "altitude": a.altitude, "on_end": a.on_end,
              "stale_s": a.stale_s, "leader_lost_s": a.leader_lost_s, "link_timeout_s": a.link_timeout_s}
     kw.update({k: v for k, v in flags.items() if v is not None})
     if a.safety is not None:

@@ -23,6 +23,7 @@ AGENT_KEYS: dict[str, tuple] = {
     "takeoff_timeout_s": (float, 1.0, 600.0),
     "altitude": (float, 1.0, 500.0),
     "setpoint": (str, ("velocity", "acceleration")),
+    "tracking_tau": (float, 0.0, 5.0),
     "on_end": (str, ("hold", "land")),
     "swarm": (str, None),
 }

@@ -105,6 +105,7 @@ class SitlOptions:
     airframe: str = "unicycle"  # emulator --airframe: the unicycle is the kinematics the policy was trained on
     dynamics: tuple[str, ...] = ()  # further emulator flags: --velocity-tau, --wind-* (see emulator_dynamics_argv)
     safety: str = "on"  # the agents' separation filter (swarm-agent --safety)
+    tracking_tau: float = 0.0  # s: the agents' velocity-lag compensation (swarm-agent --tracking-tau); 0: none
 
 
 @dataclass
@@ -213,7 +214,8 @@ class SitlRun:
                     "--connect", f"udpout:127.0.0.1:{v['bind_port']}", "--policy", o.policy, "--swarm", swarm,
                     "--zenoh-listen", f"{self.proto}/127.0.0.1:{port}", "--zenoh-connect", self.hub, "--keys", str(keys),
                     "--altitude", str(v["altitude"]), "--setpoint", o.setpoint, "--swarm-size", str(n),
-                    "--stale-s", str(o.stale_s), "--leader-lost-s", str(o.leader_lost_s), "--safety", o.safety]
+                    "--stale-s", str(o.stale_s), "--leader-lost-s", str(o.leader_lost_s), "--safety", o.safety,
+                    "--tracking-tau", repr(o.tracking_tau)]
             if o.zenoh_config is not None:
                 argv += ["--zenoh-config", str(o.zenoh_config)]
             agents.append(self.children.start(f"agent{v['sysid']}", argv, ep_dir / f"agent{v['sysid']}.log"))
@@ -347,7 +349,7 @@ class SitlRun:
         doc["safety"] = {"enabled": o.safety == "on", **counts,
                          "intervention_rate": counts["interventions"] / counts["ticks"] if counts["ticks"] else 0.0}
         doc.update({"world": self.world.name, "seed": o.seed, "policy": str(o.policy), "profile": self.manifest.profile,
-                    "speed": o.speed, "flavour": o.flavour, "setpoint": o.setpoint, "mode": "sitl",
+                    "speed": o.speed, "flavour": o.flavour, "setpoint": o.setpoint, "tracking_tau": o.tracking_tau, "mode": "sitl",
                     "airframe": o.airframe, "dynamics": list(o.dynamics),
                     "episode_steps": o.episode_steps, "wall_s": round(wall_s, 2),
                     "errors": [{"index": r.index, "seed": r.seed, "error": r.error} for r in results if r.error],
@@ -399,6 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Zenoh JSON5 config for the hub and every agent (TLS certificates switch the endpoints to tls/)")
     p.add_argument("--safety", choices=("on", "off"), default="on",
                    help="the agents' separation filter between the policy and the setpoints (default on)")
+    p.add_argument("--tracking-tau", type=float, default=0.0, metavar="S",
+                   help="the agents compensate a velocity loop of this time constant, s (swarm-agent --tracking-tau; "
+                        "default 0: none); set it to the airframe's --velocity-tau to cancel the lag")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     p.add_argument("--quiet", action="store_true")
     return p
@@ -433,7 +438,10 @@ def main(argv: list[str] | None = None) -> int:
                        flavour=a.flavour, setpoint=a.setpoint, telemetry_hz=a.telemetry_hz,
                        episode_steps=a.episode_steps, altitude_base=a.altitude_base, altitude_step=a.altitude_step,
                        leader_lost_s=a.leader_lost_s, stale_s=a.stale_s, plots=not a.no_plots, quiet=a.quiet, start=a.start,
-                       airframe=a.airframe, safety=a.safety)
+                       airframe=a.airframe, safety=a.safety, tracking_tau=a.tracking_tau)
+    if not (math.isfinite(a.tracking_tau) and 0.0 <= a.tracking_tau <= 5.0):
+        print(f"swarm-sitl: --tracking-tau must be in [0, 5] s, got {a.tracking_tau}", file=sys.stderr)
+        return 2
     try:
         opts.dynamics = emulator_dynamics_argv(a)
         opts.keys = Path(a.keys) if a.keys else None

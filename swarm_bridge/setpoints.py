@@ -3,7 +3,16 @@
 Velocity + yaw rate (type_mask 1479, frame LOCAL_NED) by default, acceleration + yaw rate (1087) on request, both
 in docs/mavlink.md; the horizontal part is sim.contract's action_to_velocity_setpoint, so the emulator inverts exactly
 what the simulator flies. Altitude is held per vehicle. A non-finite or out-of-range action is refused, not clipped:
-it means the policy is broken, and the agent must hold instead of flying it."""
+it means the policy is broken, and the agent must hold instead of flying it.
+
+Tracking compensation (decision, beyond the paper; docs/emulator.md): the policy was trained on vehicles that reach
+every setpoint within one tick. A multirotor's velocity loop is closer to a first-order lag of time constant tau, so
+its velocity trails the policy's intent and the formation with it. With `tracking_tau` > 0 the velocity setpoint
+inverts that lag for one control period: from the measured velocity vector v0, the setpoint v_sp with which a
+first-order loop lands exactly on the intended velocity v* after DT is v0 + (v* - v0) / (1 - exp(-DT / tau))
+(deadbeat over one tick). What it cannot undo: the vehicle's acceleration and tilt limits, which clip large
+corrections (a 30 m/s turn at the policy's full turn rate needs more lateral acceleration than a 35-degree tilt
+gives), and a tau that is wrong for the vehicle (too large overshoots, too small under-compensates)."""
 
 from __future__ import annotations
 
@@ -58,11 +67,29 @@ def altitude_hold_vd(altitude: float, target: float) -> float:
     return -climb
 
 
+def lag_compensated(target_ne: tuple[float, float], velocity_ne: tuple[float, float], tracking_tau: float,
+                    v_max: float, dt: float = DT) -> tuple[float, float]:
+    """The NED (north, east) velocity setpoint that brings a first-order velocity loop of time constant tracking_tau
+    from velocity_ne to target_ne in one period dt, its length capped at v_max (the vehicle clips it there too)."""
+    gain = 1.0 / -math.expm1(-dt / tracking_tau)  # 1 / (1 - exp(-dt / tau)), > 1
+    vn = velocity_ne[0] + (target_ne[0] - velocity_ne[0]) * gain
+    ve = velocity_ne[1] + (target_ne[1] - velocity_ne[1]) * gain
+    speed = math.hypot(vn, ve)
+    if speed > v_max:
+        vn, ve = vn * v_max / speed, ve * v_max / speed
+    return vn, ve
+
+
 def velocity_yaw_rate(v: float, psi: float, u: float, omega: float, role: int, altitude: float, target_altitude: float,
-                      dt: float = DT) -> Setpoint:
-    """Velocity + yaw rate: the speed reached after one step along the current heading, and the turn rate."""
+                      dt: float = DT, tracking_tau: float = 0.0,
+                      velocity_ne: tuple[float, float] | None = None) -> Setpoint:
+    """Velocity + yaw rate: the speed reached after one step along the current heading, and the turn rate.
+
+    With tracking_tau > 0 and the measured NED velocity, the setpoint is lag-compensated (module docstring)."""
     u, omega = check_action(u, omega, role)
     vn, ve, yaw_rate = action_to_velocity_setpoint(v, psi, u, omega, role, dt)
+    if tracking_tau > 0 and velocity_ne is not None and all(math.isfinite(c) for c in velocity_ne):
+        vn, ve = lag_compensated((vn, ve), velocity_ne, tracking_tau, limits_for(role).v_max, dt)
     return Setpoint(MASK_VELOCITY_YAW_RATE, vn=vn, ve=ve, vd=altitude_hold_vd(altitude, target_altitude), yaw_rate=yaw_rate)
 
 
@@ -81,10 +108,12 @@ def accel_yaw_rate(v: float, psi: float, u: float, omega: float, role: int, dt: 
 
 
 def to_setpoint(kind: str, v: float, psi: float, u: float, omega: float, role: int, altitude: float,
-                target_altitude: float, dt: float = DT) -> Setpoint:
-    """The setpoint of `kind` ('velocity' or 'acceleration') for action [u, omega] at state (v, psi, altitude)."""
+                target_altitude: float, dt: float = DT, tracking_tau: float = 0.0,
+                velocity_ne: tuple[float, float] | None = None) -> Setpoint:
+    """The setpoint of `kind` ('velocity' or 'acceleration') for action [u, omega] at state (v, psi, altitude);
+    tracking_tau and the measured NED velocity lag-compensate a velocity setpoint (module docstring)."""
     if kind == "velocity":
-        return velocity_yaw_rate(v, psi, u, omega, role, altitude, target_altitude, dt)
+        return velocity_yaw_rate(v, psi, u, omega, role, altitude, target_altitude, dt, tracking_tau, velocity_ne)
     if kind == "acceleration":
         return accel_yaw_rate(v, psi, u, omega, role, dt)
     raise ValueError(f"unknown setpoint kind {kind!r}: expected one of {SETPOINT_KINDS}")

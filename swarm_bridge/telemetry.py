@@ -49,6 +49,7 @@ class VehicleState:
     y: float = math.nan  # world, m north
     altitude: float = math.nan  # m above home (from -z of LOCAL_POSITION_NED)
     v: float = math.nan  # horizontal speed m/s
+    velocity_ne: tuple[float, float] = (math.nan, math.nan)  # horizontal velocity m/s, NED north and east
     psi: float = math.nan  # heading rad, CCW from east
     t_ms: float | None = None  # time_boot_ms of the latest LOCAL_POSITION_NED: the vehicle clock
     attitude_t_ms: float | None = None
@@ -101,6 +102,7 @@ class VehicleState:
         x, y, _, alt = ned_to_world(m.x, m.y, m.z, 0.0)
         self.x, self.y, self.altitude = float(x), float(y), float(alt)
         self.v = math.hypot(m.vx, m.vy)
+        self.velocity_ne = (float(m.vx), float(m.vy))
         self.t_ms = float(m.time_boot_ms)
 
     def on_attitude(self, m) -> None:

@@ -298,3 +298,44 @@ def test_gusts_are_seeded():
     mean = seq_a.reshape(-1, 2).mean(axis=0)
     assert mean == pytest.approx(cfg.steady(), abs=0.6)  # 60 s of 2 s-correlated gusts around the steady wind
     assert 0.8 < seq_a[:, :, 0].std() < 2.2
+
+
+def test_tracking_compensation_cancels_the_velocity_lag(make):
+    """The agent's lag-compensated velocity setpoints (swarm_bridge.setpoints, tracking_tau) against the real
+    multirotor: a closed loop at the agent's 10 Hz, reading LOCAL_POSITION_NED and sending what to_setpoint makes of
+    a constant acceleration u = 2 m/s^2 along a fixed heading. Uncompensated, each tick asks for the measured speed
+    plus u * DT and the lag delivers a fraction (1 - exp(-DT / tau)) of that, so the speed ramps several times slower
+    than the unicycle's (measured: about 4 m/s behind after 1.5 s); compensated with the true tau, it keeps up."""
+    from sim.contract import DT
+    from swarm_bridge.setpoints import to_setpoint
+
+    tau, u, psi = 0.6, 2.0, math.pi / 2  # world heading north: NED velocity (v, 0)
+    errors = {}
+    for comp in (0.0, tau):
+        emu = make(flavour="px4", vehicles=1, velocity_tau=tau, telemetry_hz=50.0, speed=2.0, **MR)
+        c = Client(port_of(emu))
+        take_off(c, "px4", emu)
+        enter_setpoint_mode(c, "px4", mask=VEL_YAWRATE, vn=10.0)
+        c.stream(1.5, mask=VEL_YAWRATE, vn=10.0)  # 3 s emulated: settled at 10 m/s
+        lp = c.recv(("LOCAL_POSITION_NED",))
+        t0 = t_next = lp.time_boot_ms / 1000.0
+        v0 = math.hypot(lp.vx, lp.vy)
+        gaps = []
+        while True:
+            lp = c.recv(("LOCAL_POSITION_NED",))
+            t = lp.time_boot_ms / 1000.0
+            v = math.hypot(lp.vx, lp.vy)
+            if t - t0 > 1.5:
+                gaps.append(v0 + u * (t - t0) - v)  # the unicycle's speed ramp minus the vehicle's
+            if t - t0 > 3.0:
+                break
+            if t >= t_next:
+                sp = to_setpoint("velocity", v, psi, u, 0.0, LEADER, 20.0, 20.0, tracking_tau=comp,
+                                 velocity_ne=(lp.vx, lp.vy))
+                c.setpoint(mask=VEL_YAWRATE, vn=sp.vn, ve=sp.ve)
+                t_next += DT
+        c.close()
+        errors[comp] = float(np.mean(gaps))
+    print("mean speed behind the ramp, m/s, by tracking_tau:", errors)
+    assert errors[0.0] > 2.0 * u * tau, errors  # far behind: more than twice the open-loop lag u * tau
+    assert abs(errors[tau]) < 0.1 * errors[0.0], errors

@@ -85,3 +85,18 @@ def test_float32_edge_of_the_range_is_accepted_and_unknown_kind_rejected():
         check_action(6.0, 0.0, LEADER)  # a follower's acceleration is out of a leader's range
     with pytest.raises(ValueError, match="unknown setpoint kind"):
         to_setpoint("position", 15.0, 0.0, 0.0, 0.0, LEADER, 20.0, 20.0)
+
+
+def test_lag_compensation_lands_a_first_order_loop_on_the_target_in_one_period():
+    from swarm_bridge.setpoints import lag_compensated
+
+    tau, v0, target = 0.4, (12.0, 3.0), (14.0, 5.5)
+    vn, ve = lag_compensated(target, v0, tau, v_max=30.0)
+    k = 1.0 - math.exp(-DT / tau)  # the exact first-order step over one period
+    assert (v0[0] + (vn - v0[0]) * k, v0[1] + (ve - v0[1]) * k) == pytest.approx(target, abs=1e-9)
+    assert math.hypot(*lag_compensated((29.0, 0.0), (20.0, 0.0), tau, v_max=30.0)) == pytest.approx(30.0)
+    # 0 (the default) and an unknown velocity leave the contract's setpoint as it was
+    plain = velocity_yaw_rate(15.0, 0.3, 2.0, 0.5, LEADER, 20.0, 20.0)
+    assert velocity_yaw_rate(15.0, 0.3, 2.0, 0.5, LEADER, 20.0, 20.0, tracking_tau=0.0, velocity_ne=v0) == plain
+    assert velocity_yaw_rate(15.0, 0.3, 2.0, 0.5, LEADER, 20.0, 20.0, tracking_tau=tau,
+                             velocity_ne=(math.nan, math.nan)) == plain
