@@ -1,9 +1,9 @@
-"""Training configuration: the TOML under configs/train, validated key by key on load."""
+"""Training configuration: the TOML under configs/train, validated key by key on load against TRAIN_SCHEMA
+(sim.config_schema: one error type and message shape with the worlds, the agent and the emulator)."""
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,7 +14,8 @@ from policies.curriculum import CurriculumConfig
 from policies.methods import LEARNED, MLP_METHODS, SINGLE_WORLD, inert_keys_in
 from policies.mlp_learners import MLPConfig
 from sim.contract import PROFILES
-from sim.worlds import ConfigError, world_path
+from sim.config_schema import Choice, ConfigError, Flag, Items, Number, Spec, Text
+from sim.worlds import world_path
 
 
 @dataclass
@@ -61,57 +62,45 @@ class TrainConfig:
 
 CRITIC_TRANSFERS = ("reinit", "keep")
 AFTER_CURRICULUM = ("stop", "continue")
-_POSITIVE = {"num_envs", "updates_per_step", "batch_size", "window", "threads", "replay_capacity"}
-_UNIT = {"gamma", "tau", "sr_threshold", "fkr_threshold", "rho_base", "rho_decay", "rho_min", "exploration_noise"}
-_NONNEGATIVE = {"bc_coef"}
+_COUNT, _SHARE = Number(1, None, integer=True), Number(0.0, 1.0)
+# The bounds and choices of the training keys, declared once (sim.config_schema); a key not named here takes
+# the plain spec of its default's type (a finite number, an integer >= 0, true / false, a string).
+TRAIN_SCHEMA: dict[tuple[str, str], Spec] = {
+    ("run", "num_envs"): _COUNT, ("run", "updates_per_step"): _COUNT, ("run", "threads"): _COUNT,
+    ("run", "replay_capacity"): _COUNT, ("sac", "batch_size"): _COUNT, ("curriculum", "window"): _COUNT,
+    ("run", "profile"): Choice(PROFILES), ("sac", "profile"): Choice(PROFILES), ("run", "algorithm"): Choice(LEARNED),
+    ("run", "after_curriculum"): Choice(AFTER_CURRICULUM), ("run", "critic_transfer"): Choice(CRITIC_TRANSFERS),
+    ("sac", "gamma"): _SHARE, ("sac", "tau"): _SHARE, ("curriculum", "sr_threshold"): _SHARE,
+    ("curriculum", "fkr_threshold"): _SHARE, ("curriculum", "rho_base"): _SHARE, ("curriculum", "rho_decay"): _SHARE,
+    ("curriculum", "rho_min"): _SHARE, ("mlp", "exploration_noise"): _SHARE, ("sac", "bc_coef"): Number(0.0, None),
+    ("mlp", "hidden"): Items(_COUNT), ("curriculum", "max_episodes_per_stage"): Items(_COUNT),
+    ("curriculum", "worlds"): Items(Text()),  # and each must name a world (world_path), checked below
+}
+
+
+def _spec(table: str, key: str, default: Any) -> Spec:
+    if (table, key) in TRAIN_SCHEMA:
+        return TRAIN_SCHEMA[(table, key)]
+    if isinstance(default, bool):
+        return Flag()
+    if isinstance(default, int):
+        return Number(0, None, integer=True)
+    if isinstance(default, float):
+        return Number()
+    if isinstance(default, str):
+        return Text()
+    raise TypeError(f"training key {table}.{key}: no spec for a default of type {type(default).__name__}")
 
 
 def _coerce(source: str, table: str, key: str, default: Any, value: Any) -> Any:
-    where = f"{source}: key '{table}.{key}'"
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true or false, got {value!r}")
-        return value
-    if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int) or value < (1 if key in _POSITIVE else 0):
-            raise ConfigError(f"{where}: expected an integer >= {1 if key in _POSITIVE else 0}, got {value!r}")
-        return value
-    if isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
-        if key in _UNIT and not 0.0 <= value <= 1.0:
-            raise ConfigError(f"{where}: expected a number in [0, 1], got {value!r}")
-        if key in _NONNEGATIVE and value < 0:
-            raise ConfigError(f"{where}: expected a number >= 0, got {value!r}")
-        return float(value)
-    if isinstance(default, str):
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        if key == "profile" and value not in PROFILES:
-            raise ConfigError(f"{where}: expected one of {list(PROFILES)}, got {value!r}")
-        if key == "algorithm" and value not in LEARNED:
-            raise ConfigError(f"{where}: expected one of {list(LEARNED)}, got {value!r}")
-        if key == "after_curriculum" and value not in AFTER_CURRICULUM:
-            raise ConfigError(f"{where}: expected one of {list(AFTER_CURRICULUM)}, got {value!r}")
-        if key == "critic_transfer" and value not in CRITIC_TRANSFERS:
-            raise ConfigError(f"{where}: expected one of {list(CRITIC_TRANSFERS)}, got {value!r}")
-        return value
-    if isinstance(default, tuple):
-        if not isinstance(value, (list, tuple)) or not value:
-            raise ConfigError(f"{where}: expected a non-empty list, got {value!r}")
-        kind = type(default[0])
-        if not all(isinstance(v, kind) and not isinstance(v, bool) for v in value):
-            raise ConfigError(f"{where}: expected a list of {kind.__name__}, got {value!r}")
-        if key == "hidden" and not all(v >= 1 for v in value):
-            raise ConfigError(f"{where}: expected widths >= 1, got {value!r}")
-        if key == "worlds":
-            for w in value:
-                try:
-                    world_path(w)
-                except ConfigError as exc:  # its message names the world; add the file and the key
-                    raise ConfigError(f"{where}: {exc}") from exc
-        return tuple(value)
-    raise ConfigError(f"{where}: unsupported value {value!r}")
+    value = _spec(table, key, default).check(value, source, f"{table}.{key}")
+    if (table, key) == ("curriculum", "worlds"):
+        for w in value:
+            try:
+                world_path(w)
+            except ConfigError as exc:  # its message names the world; add the file and the key
+                raise ConfigError(f"{source}: key '{table}.{key}': {exc}") from exc
+    return value
 
 
 def _section(source: str, table: str, cls, data: dict) -> Any:

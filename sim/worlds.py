@@ -1,19 +1,21 @@
 """World configurations: loading the TOML worlds under configs/worlds and validating every key.
 
 A world is the curriculum stage it describes (followers, obstacles), its spawn regions, its
-obstacle motion, its noise and its episode length. Errors name the file, the key and what was
-expected, so a typo in a config never becomes a silent default."""
+obstacle motion, its noise and its episode length. Each key's bounds or choices are declared once
+(WORLD_SCHEMA, checked by sim.config_schema); errors (sim.config_schema.ConfigError, re-exported
+here) name the file, the key and what was expected, so a typo never becomes a silent default.
+A world file states only what differs from WorldConfig's defaults (world5, docs/world.md)."""
 
 from __future__ import annotations
 
 import dataclasses
 import importlib.resources
-import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sim.config_schema import Choice, ConfigError, Number, Spec, Span, Text, check_table, fail
 from sim.contract import AIRSPACE_X, AIRSPACE_Y, PROFILES
 
 
@@ -27,10 +29,6 @@ def _config_dir() -> Path:
 
 CONFIG_DIR = _config_dir()
 WORLD_DIR = CONFIG_DIR / "worlds"
-
-
-class ConfigError(ValueError):
-    """A configuration file or override that does not validate; the message names where and why."""
 
 
 Range = tuple[float, float]
@@ -96,70 +94,46 @@ class WorldConfig:
 
 
 _FIELDS = {f.name: f for f in dataclasses.fields(WorldConfig) if f.name != "source"}
-_CHOICES = {"observation_profile": PROFILES, "obstacle_motion": ("dynamic", "static"), "follower_spawn": ("near", "far"),
-            "leader_speed_match": ("sum", "mean")}
-_INT_BOUNDS = {"followers": (1, MAX_FOLLOWERS), "obstacles": (0, 64), "max_followers": (1, 64), "max_obstacles": (0, 64),
-               "episode_steps": (1, 1_000_000)}
-_FLOAT_BOUNDS = {"noise_std": (0.0, 100.0), "obstacle_goal_clearance": (0.0, 1000.0), "obstacle_vehicle_clearance": (0.0, 1000.0),
-                 "follower_edge_clearance": (0.0, 300.0), "follower_separation": (0.0, 100.0),
-                 "vehicle_collision_radius": (0.0, 100.0), "separation_radius": (0.0, 200.0)}
-_AREA = {"x": (0.0, AIRSPACE_X), "y": (0.0, AIRSPACE_Y)}
+_AIRSPACE = {"x": AIRSPACE_X, "y": AIRSPACE_Y}
 
 
-def _fail(source: str, key: str, expected: str, got: Any) -> ConfigError:
-    return ConfigError(f"{source}: key '{key}': expected {expected}, got {got!r}")
-
-
-def _check(source: str, key: str, value: Any) -> Any:
-    kind = _FIELDS[key].type
-    if key in _CHOICES:
-        if value not in _CHOICES[key]:
-            raise _fail(source, key, f"one of {list(_CHOICES[key])}", value)
-        return value
-    if kind == "str":
-        if not isinstance(value, str):
-            raise _fail(source, key, "a string", value)
-        return value
-    if kind == "int":
-        lo, hi = _INT_BOUNDS[key]
-        if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-            raise _fail(source, key, f"an integer in [{lo}, {hi}]", value)
-        return value
-    if kind == "float":
-        lo, hi = _FLOAT_BOUNDS[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or not lo <= value <= hi:
-            raise _fail(source, key, f"a number in [{lo}, {hi}]", value)
-        return float(value)
-    # a [lo, hi] range
-    if (not isinstance(value, (list, tuple)) or len(value) != 2
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
-            or value[0] > value[1]):
-        raise _fail(source, key, "a [low, high] pair of numbers with low <= high", value)
-    lo, hi = float(value[0]), float(value[1])
+def _span(key: str) -> Span:
+    """A range key's bounds: positions inside the airspace along their axis, speeds non-negative."""
     axis = key.rsplit("_", 1)[-1]
-    if axis in _AREA and key not in ("follower_ring",):
-        a_lo, a_hi = _AREA[axis]
-        if lo < a_lo or hi > a_hi:
-            raise _fail(source, key, f"a range inside the airspace {axis} in [{a_lo}, {a_hi}]", value)
-    if key.endswith("_speed") and lo < 0:
-        raise _fail(source, key, "non-negative speeds", value)
-    return (lo, hi)
+    if axis in _AIRSPACE and key != "follower_ring":
+        return Span(0.0, _AIRSPACE[axis], within=f"the airspace {axis} in [0.0, {_AIRSPACE[axis]}]")
+    if key.endswith("_speed"):
+        return Span(0.0, None, within="non-negative speeds")
+    return Span()
+
+
+# Every world key's bounds or choices, declared once (sim.config_schema); build_world checks each against it.
+WORLD_SCHEMA: dict[str, Spec] = {
+    "name": Text(),
+    "followers": Number(1, MAX_FOLLOWERS, integer=True), "obstacles": Number(0, 64, integer=True),
+    "max_followers": Number(1, MAX_FOLLOWERS, integer=True), "max_obstacles": Number(0, 64, integer=True),
+    "episode_steps": Number(1, 1_000_000, integer=True),
+    "noise_std": Number(0.0, 100.0), "obstacle_goal_clearance": Number(0.0, 1000.0),
+    "obstacle_vehicle_clearance": Number(0.0, 1000.0), "follower_edge_clearance": Number(0.0, 300.0),
+    "follower_separation": Number(0.0, 100.0), "vehicle_collision_radius": Number(0.0, 100.0),
+    "separation_radius": Number(0.0, 200.0),
+    "observation_profile": Choice(PROFILES), "obstacle_motion": Choice(("dynamic", "static")),
+    "follower_spawn": Choice(("near", "far")), "leader_speed_match": Choice(("sum", "mean")),
+} | {k: _span(k) for k, f in _FIELDS.items() if f.type == "Range"}
+assert set(WORLD_SCHEMA) == set(_FIELDS), sorted(set(WORLD_SCHEMA) ^ set(_FIELDS))  # a new field needs its spec
 
 
 def build_world(data: dict[str, Any], source: str = "<dict>", partial_keys: set[str] | None = None) -> WorldConfig:
     """Validate a mapping of world keys into a WorldConfig; unknown keys are errors."""
-    unknown = sorted(set(data) - set(_FIELDS) - {"source"})
-    if unknown:
-        raise ConfigError(f"{source}: unknown key(s) {unknown}; known keys are {sorted(_FIELDS)}")
-    values = {k: _check(source, k, v) for k, v in data.items() if k != "source"}
+    values = check_table(WORLD_SCHEMA, {k: v for k, v in data.items() if k != "source"}, source)
     cfg = WorldConfig(**values, source=source)
     if cfg.followers > cfg.max_followers:
-        raise _fail(source, "max_followers", f"at least followers = {cfg.followers}", cfg.max_followers)
+        raise fail(source, "max_followers", f"at least followers = {cfg.followers}", cfg.max_followers)
     if cfg.separation_radius and cfg.separation_radius < cfg.vehicle_collision_radius:
-        raise _fail(source, "separation_radius", f"0 or at least vehicle_collision_radius = {cfg.vehicle_collision_radius}",
+        raise fail(source, "separation_radius", f"0 or at least vehicle_collision_radius = {cfg.vehicle_collision_radius}",
                     cfg.separation_radius)
     if cfg.obstacles > cfg.max_obstacles:
-        raise _fail(source, "max_obstacles", f"at least obstacles = {cfg.obstacles}", cfg.max_obstacles)
+        raise fail(source, "max_obstacles", f"at least obstacles = {cfg.obstacles}", cfg.max_obstacles)
     return cfg
 
 

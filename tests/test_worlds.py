@@ -69,3 +69,31 @@ def test_every_shipped_world_file_validates():
     assert {"world1", "world2", "world3", "world4", "world5"} <= set(names)
     for n in names:
         load_world(n)
+
+
+def test_world_files_are_deltas_on_the_documented_defaults():
+    """A shipped world states only keys that differ from WorldConfig's defaults (docs/world.md, World keys)."""
+    import tomllib
+
+    from sim.worlds import WorldConfig
+
+    defaults = WorldConfig().to_dict()
+    for path in sorted(WORLD_DIR.glob("*.toml")):
+        table = tomllib.loads(path.read_text())["world"]
+        restated = [k for k, v in table.items() if k != "name" and defaults[k] == (list(v) if isinstance(v, tuple) else v)]
+        assert not restated, (path.name, restated)
+
+
+@pytest.mark.parametrize("alias, base", [("world4_meanmatch", "world4"), ("world5_meanmatch", "world5")])
+def test_meanmatch_names_saved_runs_use_resolve_to_their_world_with_the_mean(alias, base):
+    w, b = load_world(alias), load_world(base)
+    assert w.leader_speed_match == "mean" and b.leader_speed_match == "sum"
+    assert w.to_dict() == b.to_dict() | {"name": alias, "leader_speed_match": "mean"}
+
+
+def test_one_error_type_for_every_config():
+    from policies.train_config import ConfigError as TrainError
+    from sim.config_schema import ConfigError as SchemaError
+
+    assert ConfigError is SchemaError is TrainError
+    assert issubclass(ConfigError, ValueError)  # callers that catch ValueError keep working

@@ -15,7 +15,7 @@ import sys
 
 from sim.emulator.emulator import Emulator, EmulatorConfig
 from sim.emulator.telemetry import Geodetic
-from sim.worlds import ConfigError
+from sim.config_schema import EMULATOR_SCHEMA, ConfigError, cli_type
 
 
 def _rate(text: str) -> tuple[str, float]:
@@ -36,17 +36,20 @@ class _Parser(argparse.ArgumentParser):
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="swarm-emulator", description=__doc__.split("\n\n")[0])
     p.add_argument("--world", default="world5", help="world name (configs/worlds) or a TOML path")
-    p.add_argument("--vehicles", type=int, default=None, help="vehicle count (default: 1 leader + the world's followers)")
+    p.add_argument("--vehicles", type=cli_type(EMULATOR_SCHEMA["vehicles"], int), default=None,
+                   help="vehicle count (default: 1 leader + the world's followers)")
     p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
-    p.add_argument("--speed", type=float, default=1.0, help="emulated seconds per wall second")
-    p.add_argument("--seed", type=int, default=0, help="episode seed of the spawn (as the simulator's)")
+    p.add_argument("--speed", type=cli_type(EMULATOR_SCHEMA["speed"]), default=1.0,
+                   help=f"emulated seconds per wall second: {EMULATOR_SCHEMA['speed'].describe()}")
+    p.add_argument("--seed", type=cli_type(EMULATOR_SCHEMA["seed"], int), default=0,
+                   help="episode seed of the spawn (as the simulator's)")
     p.add_argument("--host", default="127.0.0.1", help="address the vehicle sockets bind")
     p.add_argument("--bind-base", type=int, default=14580, help="vehicle i binds BIND_BASE+i (0: ephemeral)")
     p.add_argument("--send-base", type=int, default=14540, help="vehicle i sends to SEND_BASE+i (-1: reply only)")
     p.add_argument("--send-host", default="127.0.0.1")
     p.add_argument("--gcs-port", type=int, default=None, help="also stream to a GCS on this port (PX4: 14550)")
     p.add_argument("--gcs-bind-base", type=int, default=18570)
-    p.add_argument("--tick-hz", type=float, default=50.0, help="physics ticks per emulated second")
+    p.add_argument("--tick-hz", type=cli_type(EMULATOR_SCHEMA["tick_hz"]), default=50.0, help="physics ticks per emulated second")
     p.add_argument("--telemetry-hz", type=float, default=50.0, help="ATTITUDE / LOCAL_POSITION_NED / GLOBAL_POSITION_INT rate")
     p.add_argument("--rate", type=_rate, action="append", default=[], metavar="MSG=HZ", help="override one stream's rate")
     p.add_argument("--telemetry-path", choices=("fleet", "per-vehicle"), default="fleet",

@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from sim.config_schema import EMULATOR_SCHEMA
 from sim.contract import LEADER, limits_for, world_to_ned
 from sim.emulator.airframes import AirframeConfig, make_fleet
 from sim.emulator.commands import handle_command, handle_set_mode
@@ -104,10 +105,8 @@ class EmulatorConfig:
 
     def validate(self) -> None:
         """Range-check everything that does not depend on the world (validate_fleet does the rest)."""
-        if not (math.isfinite(self.speed) and 0.01 <= self.speed <= 1000):
-            raise ValueError(f"speed must be in [0.01, 1000], got {self.speed}")
-        if not (math.isfinite(self.tick_hz) and 1 <= self.tick_hz <= 2000):
-            raise ValueError(f"tick_hz must be in [1, 2000], got {self.tick_hz}")
+        for key in ("speed", "tick_hz", "seed") + (("vehicles",) if self.vehicles is not None else ()):
+            EMULATOR_SCHEMA[key].check(getattr(self, key), "emulator", key)  # the ranges swarm-sitl takes too
         if not (math.isfinite(self.telemetry_hz) and 0 <= self.telemetry_hz <= self.tick_hz):
             raise ValueError(f"telemetry_hz must be in [0, tick_hz = {self.tick_hz:g}] (one message per stream and "
                              f"tick at most), got {self.telemetry_hz}")
@@ -118,10 +117,6 @@ class EmulatorConfig:
             raise ValueError(f"flavour must be 'px4' or 'ardupilot', got {self.flavour!r}")
         if self.telemetry_path not in ("fleet", "per-vehicle"):
             raise ValueError(f"telemetry_path must be 'fleet' or 'per-vehicle', got {self.telemetry_path!r}")
-        if self.vehicles is not None and not 1 <= self.vehicles <= 1000:
-            raise ValueError(f"vehicles must be in [1, 1000], got {self.vehicles}")
-        if not 0 <= self.seed < 2**64:  # episode seeds are uint64 (sim.seeds)
-            raise ValueError(f"seed must be in [0, 2^64), got {self.seed}")
         if self.episode_steps is not None and not 1 <= self.episode_steps <= MAX_EPISODE_STEPS:
             raise ValueError(f"episode_steps must be in [1, {MAX_EPISODE_STEPS}], got {self.episode_steps}")
         for name in ("altitude_base", "altitude_step"):
