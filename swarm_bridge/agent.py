@@ -151,6 +151,9 @@ class Agent:
         self.seq = 0
         self.ticks = 0
         self.policy_ticks = 0
+        # issue 14: the staleness failsafe's work, per policy tick: teammates masked (of the swarm size, or of those
+        # ever heard), and ticks a follower flew with its leader masked (older than stale_s, within leader_lost_s)
+        self.masked = {"teammates": 0, "leader": 0}
         self.safety_stats = InterventionStats()
         self.altitude_target = math.nan
         self.last_action: np.ndarray | None = None
@@ -198,7 +201,7 @@ class Agent:
                 "mode": st.mode, "armed": st.armed, "t_ms": st.t_ms, "seq": self.seq,
                 "x": _num(st.x), "y": _num(st.y), "speed": _num(st.v), "psi": _num(st.psi), "alt": _num(st.altitude),
                 "setpoints": self.link.counters.sent_setpoints, "policy_ticks": self.policy_ticks,
-                "safety": self._safety_status(),
+                "safety": self._safety_status(), "masked": dict(self.masked),
                 "bus": self.bus.counters(), "link": self.link.counter_dict(), "signed_bus": self.auth is not None,
                 "leader_heard": None if self.role == LEADER else self.bus.leader_heard(st.t_ms, self.leader_lost_ms)}
 
@@ -484,6 +487,7 @@ class Agent:
         st = self.link.state
         if self.role == LEADER:
             keys = [tm.sample.z for tm in self.bus.fresh(now, self.stale_ms, FOLLOWER)]
+            self._count_masked(len(keys), 1)
             action = self.policy.leader_action(z, keys)
         else:
             age = math.inf if leader is None else leader.age_ms(now)
@@ -492,6 +496,8 @@ class Agent:
                 return
             z_leader = leader.sample.z if age <= self.stale_ms else None  # stale: masked, not trusted
             others = [tm.sample.z for tm in self.bus.fresh(now, self.stale_ms, FOLLOWER)]
+            self.masked["leader"] += z_leader is None
+            self._count_masked(len(others) + (z_leader is not None), 1)
             action = self.policy.follower_action(z, z_leader, others)
         if self.cfg.safety_enabled:
             action = self._separate(action, now)
@@ -508,6 +514,11 @@ class Agent:
         self.policy_ticks += 1
         self.last_action = action
 
+
+    def _count_masked(self, fresh: int, own: int) -> None:
+        """Add this tick's masked teammates: the others of the swarm (--swarm-size, else those ever heard) not fresh."""
+        expected = (self.cfg.swarm_size - own) if self.cfg.swarm_size else len(self.bus.teammates)
+        self.masked["teammates"] += max(0, expected - fresh)
 
     def _separate(self, action: np.ndarray, now: float) -> np.ndarray:
         """The separation filter (swarm_bridge.safety) on this vehicle's action: every teammate heard

@@ -105,6 +105,8 @@ class SitlOptions:
     airframe: str = "unicycle"  # emulator --airframe: the unicycle is the kinematics the policy was trained on
     dynamics: tuple[str, ...] = ()  # further emulator flags: --velocity-tau, --wind-* (see emulator_dynamics_argv)
     safety: str = "on"  # the agents' separation filter (swarm-agent --safety)
+    hosts: str = "local"  # issue 14: "netns": every vehicle and the ground station on a host (namespace) of its own
+    net_config: Path | None = None  # issue 14: the --hosts netns TOML (swarm_bridge.netsitl.NetConfig)
     tracking_tau: float = 0.0  # s: the agents' velocity-lag compensation (swarm-agent --tracking-tau); 0: none
 
 
@@ -119,11 +121,14 @@ class EpisodeResult:
     agent_failsafes: list[str] = field(default_factory=list)
     start_speeds: list[float] = field(default_factory=list)
     safety: dict[str, int] = field(default_factory=dict)  # the agents' filter counts, summed: ticks, interventions, infeasible
+    agent_states: dict[str, dict] = field(default_factory=dict)  # issue 14: each agent's last status, abridged
+    extra: dict[str, Any] = field(default_factory=dict)  # issue 14: what a subclass adds (swarm_bridge.netsitl)
 
     def to_dict(self) -> dict[str, Any]:
         d = {"index": self.index, "seed": self.seed, "wall_s": round(self.wall_s, 2), "error": self.error,
              "agents_held": self.agents_held, "agent_failsafes": self.agent_failsafes,
-             "start_speeds": [round(v, 2) for v in self.start_speeds], "safety": self.safety}
+             "start_speeds": [round(v, 2) for v in self.start_speeds], "safety": self.safety,
+             "agent_states": self.agent_states, **self.extra}
         if self.record is not None:
             d.update(self.record.to_dict())
         return d
@@ -173,7 +178,7 @@ class SitlRun:
         if o.start == "spawn":
             argv += ["--start-at-spawn-state"]
         argv += ["--airframe", o.airframe, *o.dynamics]
-        emu = self.children.start("emulator", argv, ep_dir / "emulator.log", stdout_pipe=True)
+        emu = self.children.start("emulator", self._emulator_argv(argv), ep_dir / "emulator.log", stdout_pipe=True)
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             ready, _, _ = select.select([emu.proc.stdout], [], [], 0.2)
@@ -208,18 +213,44 @@ class SitlRun:
             if member is None or member.role != v["role"]:
                 raise EpisodeError(f"{keys}: vehicle {v['sysid']} is the emulator's {v['role']}, the roster says "
                                    f"{member.role if member else 'nothing'}")
-            port = free_tcp_port()
-            self.ports["zenoh_tcp"].append(port)
             argv = [PY, "-m", "swarm_bridge.cli", "--id", str(v["sysid"]), "--role", v["role"],
                     "--connect", f"udpout:127.0.0.1:{v['bind_port']}", "--policy", o.policy, "--swarm", swarm,
-                    "--zenoh-listen", f"{self.proto}/127.0.0.1:{port}", "--zenoh-connect", self.hub, "--keys", str(keys),
+                    *self._agent_bus_argv(v), "--keys", str(keys),
                     "--altitude", str(v["altitude"]), "--setpoint", o.setpoint, "--swarm-size", str(n),
                     "--stale-s", str(o.stale_s), "--leader-lost-s", str(o.leader_lost_s), "--safety", o.safety,
                     "--tracking-tau", repr(o.tracking_tau)]
-            if o.zenoh_config is not None:
-                argv += ["--zenoh-config", str(o.zenoh_config)]
-            agents.append(self.children.start(f"agent{v['sysid']}", argv, ep_dir / f"agent{v['sysid']}.log"))
+            agents.append(self.children.start(f"agent{v['sysid']}", self._agent_argv(v, argv),
+                                              ep_dir / f"agent{v['sysid']}.log"))
         return agents
+
+    # ---- where the processes run (issue 14: swarm_bridge.netsitl overrides these for --hosts netns) --------------
+    def _emulator_argv(self, argv: list[str]) -> list[str]:
+        return argv
+
+    def _agent_bus_argv(self, v: dict) -> list[str]:
+        """The agent's Zenoh flags: a peer on its own loopback port, connected to the launcher's hub."""
+        port = free_tcp_port()
+        self.ports["zenoh_tcp"].append(port)
+        argv = ["--zenoh-listen", f"{self.proto}/127.0.0.1:{port}", "--zenoh-connect", self.hub]
+        if self.o.zenoh_config is not None:
+            argv += ["--zenoh-config", str(self.o.zenoh_config)]
+        return argv
+
+    def _agent_argv(self, v: dict, argv: list[str]) -> list[str]:
+        return argv
+
+    def _open_ground_station(self) -> GroundStation:
+        return GroundStation("sitl", listen=[self.hub], config_file=self.o.zenoh_config)
+
+    def _episode_extra(self, index: int) -> dict[str, Any]:
+        return {}
+
+    def _summary_extra(self) -> dict[str, Any]:
+        return {}
+
+    def _flight_event(self, event: str, index: int, truth: TruthLog) -> None:
+        """Called with 'mission' (just published), 'step' (every poll of the flight loop) and 'end' (the agents were
+        told the mission ended, before they stop); the local launcher has nothing to do."""
 
     def _check_alive(self, emu: Child, agents: list[Child]) -> None:
         for c in [emu, *agents]:
@@ -256,6 +287,7 @@ class SitlRun:
             goal = tuple(info["goal"])
             mission_seq = 1
             self.gs.publish(Mission(mission_seq, "active", goal))
+            self._flight_event("mission", index, truth)
             steps_limit = info["episode_steps"]
             # wall budget: the whole episode at the emulator's speed, three times over, plus start-up slack
             episode_deadline = time.monotonic() + 3.0 * steps_limit * info["dt"] / o.speed + 30.0
@@ -265,6 +297,7 @@ class SitlRun:
                 if truth.finished:
                     break
                 self._check_alive(emu, agents)
+                self._flight_event("step", index, truth)
                 now = time.monotonic()
                 if now > episode_deadline:
                     self.say(f"episode {index}: no episode end within the wall budget; scoring what the log holds")
@@ -276,14 +309,21 @@ class SitlRun:
             start_speeds = [v["v"] for v in truth.steps[0]["vehicles"]] if truth.steps else []
             self.gs.publish(Mission(mission_seq + 1, "end", goal))
             held_deadline = time.monotonic() + 5.0
+            next_repeat = time.monotonic() + MISSION_REPEAT_S
             while time.monotonic() < held_deadline and not all(
                     statuses.get(i, {}).get("state") in ("holding", "landing") for i in ids):
+                if time.monotonic() >= next_repeat:  # issue 14: on a lossy link one "end" may not arrive
+                    self.gs.publish(Mission(mission_seq + 1, "end", goal))
+                    next_repeat = time.monotonic() + MISSION_REPEAT_S
                 time.sleep(0.05)
+            self._flight_event("end", index, truth)
             held = all(statuses.get(i, {}).get("state") in ("holding", "landing") for i in ids)
             failsafes = sorted({f"{i}: {s.get('reason')}" for i in ids if (s := statuses.get(i, {})).get("reason")
                                 and s.get("reason") not in ("mission ended",) and s.get("state") == "holding"})
             safety = {k: sum(int(statuses.get(i, {}).get("safety", {}).get(k, 0)) for i in ids)
                       for k in ("ticks", "interventions", "infeasible")}
+            agent_states = {str(i): {k: statuses.get(i, {}).get(k) for k in
+                                     ("state", "reason", "t_ms", "policy_ticks", "masked", "leader_heard")} for i in ids}
             self.children.stop(agents)
             self.children.stop([emu], sig=signal.SIGINT)
             truth.poll()
@@ -293,9 +333,10 @@ class SitlRun:
             if o.plots:
                 self._plot(truth, record, ep_dir)
             return EpisodeResult(index, seed, record, time.monotonic() - t0, agents_held=held,
-                                 agent_failsafes=failsafes, start_speeds=start_speeds, safety=safety)
+                                 agent_failsafes=failsafes, start_speeds=start_speeds, safety=safety,
+                                 agent_states=agent_states, extra=self._episode_extra(index))
         except EpisodeError as exc:
-            return EpisodeResult(index, seed, None, time.monotonic() - t0, error=str(exc))
+            return EpisodeResult(index, seed, None, time.monotonic() - t0, error=str(exc), extra=self._episode_extra(index))
         finally:
             self.children.stop()
 
@@ -314,7 +355,7 @@ class SitlRun:
         o.out.mkdir(parents=True, exist_ok=True)
         seeds = eval_episode_seeds(o.seed, o.episodes)
         # one hub for the run; each episode has its own swarm name (and, unless --keys, its own keys)
-        self.gs = GroundStation("sitl", listen=[self.hub], config_file=o.zenoh_config)
+        self.gs = self._open_ground_station()
         self.say(f"{self.world.name}: {len(seeds)} episode(s) at speed {o.speed:g}, Zenoh hub {self.hub}, out {o.out}")
         results: list[EpisodeResult] = []
         t0 = time.monotonic()
@@ -357,6 +398,7 @@ class SitlRun:
                     "bus": {"signed": True, "keys": str(o.keys) if o.keys else "a fresh key directory per episode",
                             "zenoh_config": str(o.zenoh_config) if o.zenoh_config else None, "transport": self.proto,
                             "ground_station": self.gs.counters() if self.gs is not None else None}})
+        doc.update(self._summary_extra())
         path = o.out / "summary.json"
         path.write_text(json.dumps(doc, indent=2))
         if records and o.plots:
@@ -404,6 +446,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracking-tau", type=float, default=0.0, metavar="S",
                    help="the agents compensate a velocity loop of this time constant, s (swarm-agent --tracking-tau; "
                         "default 0: none); set it to the airframe's --velocity-tau to cancel the lag")
+    h = p.add_argument_group("a swarm across hosts (docs/network.md)")
+    h.add_argument("--hosts", choices=("local", "netns"), default="local",
+                   help="local: every process on this host's loopback (default); netns: each vehicle and the ground "
+                        "station in a network namespace of its own, joined through a Zenoh router (root only)")
+    h.add_argument("--net-config", default=None, metavar="TOML",
+                   help="with --hosts netns: router layout, agent mode, and each link's loss, delay, jitter, reordering")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     p.add_argument("--quiet", action="store_true")
     return p
@@ -446,8 +494,15 @@ def main(argv: list[str] | None = None) -> int:
         opts.dynamics = emulator_dynamics_argv(a)
         opts.keys = Path(a.keys) if a.keys else None
         opts.zenoh_config = Path(a.zenoh_config) if a.zenoh_config else None
-        run = SitlRun(opts)
-    except (ConfigError, ManifestError, KeyDirError, BusConfigError, ValueError, OSError) as exc:
+        opts.hosts, opts.net_config = a.hosts, Path(a.net_config) if a.net_config else None
+        if a.hosts == "netns":  # issue 14
+            from swarm_bridge.netsitl import NetSitlRun
+            run = NetSitlRun(opts)
+        elif a.net_config:
+            raise ValueError("--net-config needs --hosts netns")
+        else:
+            run = SitlRun(opts)
+    except (ConfigError, ManifestError, KeyDirError, BusConfigError, ValueError, OSError, RuntimeError) as exc:
         print(f"swarm-sitl: {exc}", file=sys.stderr)
         return 2
     signal.signal(signal.SIGTERM, _raise_interrupt)
