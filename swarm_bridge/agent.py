@@ -31,11 +31,12 @@ import numpy as np
 from sim.contract import DT, FOLLOWER, LEADER, SENSOR_RANGE
 from swarm_bridge.auth import BusAuth
 from swarm_bridge.bus import Bus
+from swarm_bridge.config import check_agent
 from swarm_bridge.link import LinkError, MavLink, SigningConfig, mavlink
 from swarm_bridge.payload import (FLAG_HOLDING, FLAG_NO_MISSION, FLAG_POLICY, FLAG_SENSOR_STALE, Mission, ObsSample)
 from swarm_bridge.policy import OnboardPolicy, follower_z, leader_z
 from swarm_bridge.safety import InterventionStats, SafetyParams, filter_actions
-from swarm_bridge.setpoints import SETPOINT_KINDS, ActionRefused, to_setpoint
+from swarm_bridge.setpoints import ActionRefused, to_setpoint
 
 ROLE_NAMES = {"leader": LEADER, "follower": FOLLOWER}
 STATUS_PERIOD_S = 0.1  # wall: periodic statuses at most 10 Hz, whatever the emulator's speed
@@ -100,25 +101,8 @@ class AgentConfig:
     zenoh_config: str | None = None  # Zenoh JSON5 config file instead of the built-in peer setup
 
     def validate(self) -> None:
-        if self.role not in ROLE_NAMES:
-            raise ValueError(f"role must be 'leader' or 'follower', got {self.role!r}")
-        if self.setpoint not in SETPOINT_KINDS:
-            raise ValueError(f"setpoint must be one of {SETPOINT_KINDS}, got {self.setpoint!r}")
-        if self.on_end not in ("hold", "land"):
-            raise ValueError(f"on_end must be 'hold' or 'land', got {self.on_end!r}")
-        if not 1.0 <= self.rate_hz <= 100.0:
-            raise ValueError(f"rate_hz must be in [1, 100], got {self.rate_hz}")
-        if not 0.0 <= self.tracking_tau <= 5.0:
-            raise ValueError(f"tracking_tau must be in [0, 5] s, got {self.tracking_tau}")
-        if not 0 <= self.uav_id <= 65535:
-            raise ValueError(f"uav_id must be in [0, 65535], got {self.uav_id}")
-        for name in ("stale_s", "leader_lost_s", "sensor_stale_s", "link_timeout_s", "prestream_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.leader_lost_s < self.stale_s:
-            raise ValueError(f"leader_lost_s ({self.leader_lost_s}) must be >= stale_s ({self.stale_s})")
-        if self.altitude is not None and not 1.0 <= self.altitude <= 500.0:
-            raise ValueError(f"altitude must be in [1, 500] m, got {self.altitude}")
+        """Every setting against the agent schema (swarm_bridge.config.AGENT_SCHEMA): ConfigError names key and range."""
+        check_agent(self)
 
 
 class Agent:

@@ -1,5 +1,7 @@
-"""Agent settings from TOML (configs/swarm/*.toml, table [agent]), validated on load with errors that name the file,
-the key and the allowed range; command-line flags override what a file sets."""
+"""Agent settings from TOML (configs/swarm/*.toml, table [agent]) and their schema (AGENT_SCHEMA, in the project's
+one config schema, sim.config_schema), validated on load with errors (ConfigError) that name the file, the key and
+the allowed range; command-line flags override what a file sets, and AgentConfig.validate checks the result
+against the same schema."""
 
 from __future__ import annotations
 
@@ -8,29 +10,41 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from sim.config_schema import Choice, ConfigError, Flag, Number, Spec, Text, check_table, fail
 from swarm_bridge.safety import SafetyParams
+from swarm_bridge.setpoints import SETPOINT_KINDS
 
-# key -> (type, low, high) for numbers, (str, allowed values) for strings
-AGENT_KEYS: dict[str, tuple] = {
-    "rate_hz": (float, 1.0, 100.0),
-    "stale_s": (float, 0.01, 60.0),
-    "leader_lost_s": (float, 0.01, 60.0),
-    "sensor_stale_s": (float, 0.01, 60.0),
-    "link_timeout_s": (float, 0.1, 60.0),
-    "prestream_s": (float, 0.1, 10.0),
-    "connect_timeout_s": (float, 1.0, 600.0),
-    "health_timeout_s": (float, 1.0, 600.0),
-    "takeoff_timeout_s": (float, 1.0, 600.0),
-    "altitude": (float, 1.0, 500.0),
-    "setpoint": (str, ("velocity", "acceleration")),
-    "tracking_tau": (float, 0.0, 5.0),
-    "on_end": (str, ("hold", "land")),
-    "swarm": (str, None),
+# Every agent setting a file ([agent]) or a flag may set: bounds and choices declared once (sim.config_schema).
+# load_agent_config checks a file against it, AgentConfig.validate (check_agent) the settings however they came.
+AGENT_SCHEMA: dict[str, Spec] = {
+    "rate_hz": Number(1.0, 100.0, unit="Hz"),
+    "stale_s": Number(0.01, 60.0, unit="s"),
+    "leader_lost_s": Number(0.01, 60.0, unit="s"),
+    "sensor_stale_s": Number(0.01, 60.0, unit="s"),
+    "link_timeout_s": Number(0.1, 60.0, unit="s"),
+    "prestream_s": Number(0.1, 10.0, unit="s"),
+    "connect_timeout_s": Number(1.0, 600.0, unit="s"),
+    "health_timeout_s": Number(1.0, 600.0, unit="s"),
+    "takeoff_timeout_s": Number(1.0, 600.0, unit="s"),
+    "altitude": Number(1.0, 500.0, unit="m"),
+    "setpoint": Choice(SETPOINT_KINDS),
+    "tracking_tau": Number(0.0, 5.0, unit="s"),
+    "on_end": Choice(("hold", "land")),
+    "swarm": Text(),
 }
+# what only the command line sets, checked with the rest by check_agent
+_IDENTITY_SCHEMA: dict[str, Spec] = {"uav_id": Number(0, 65535, integer=True), "role": Choice(("leader", "follower"))}
+_OPTIONAL = {"altitude"}  # None: the flight controller's default
 
 
-class ConfigError(ValueError):
-    """A configuration file that cannot be used; the message names the file and the key."""
+def check_agent(cfg: Any, where: str = "agent config") -> None:
+    """Validate an AgentConfig's settings against AGENT_SCHEMA; raises ConfigError naming the key and range."""
+    for key, spec in (_IDENTITY_SCHEMA | AGENT_SCHEMA).items():
+        value = getattr(cfg, key)
+        if not (value is None and key in _OPTIONAL):
+            spec.check(value, where, key)
+    if cfg.leader_lost_s < cfg.stale_s:
+        raise fail(where, "leader_lost_s", f"a number >= stale_s = {cfg.stale_s}", cfg.leader_lost_s)
 
 
 def load_agent_config(path: str | Path) -> dict[str, Any]:
@@ -48,22 +62,10 @@ def load_agent_config(path: str | Path) -> dict[str, Any]:
     table = doc.get("agent")
     if not isinstance(table, dict):
         raise ConfigError(f"{p}: needs an [agent] table")
-    out: dict[str, Any] = {}
-    for key, value in table.items():
-        if key not in AGENT_KEYS:
-            raise ConfigError(f"{p}: [agent].{key} is not a known key; known: {sorted(AGENT_KEYS)}")
-        spec = AGENT_KEYS[key]
-        if spec[0] is float:
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not spec[1] <= value <= spec[2]:
-                raise ConfigError(f"{p}: [agent].{key} = {value!r} must be a number in [{spec[1]}, {spec[2]}]")
-            out[key] = float(value)
-        else:
-            if not isinstance(value, str) or (spec[1] is not None and value not in spec[1]):
-                allowed = "a string" if spec[1] is None else f"one of {list(spec[1])}"
-                raise ConfigError(f"{p}: [agent].{key} = {value!r} must be {allowed}")
-            out[key] = value
+    out = check_table(AGENT_SCHEMA, table, str(p), prefix="agent.")
     if out.get("leader_lost_s", 1.0) < out.get("stale_s", 0.5):
-        raise ConfigError(f"{p}: [agent].leader_lost_s must be >= [agent].stale_s")
+        raise fail(str(p), "agent.leader_lost_s", f"a number >= agent.stale_s = {out.get('stale_s', 0.5)}",
+                   out.get("leader_lost_s", 1.0))
     if "safety" in doc:
         out.update(_safety_table(p, doc["safety"]))
     return out
@@ -78,18 +80,15 @@ def _safety_table(p: Path, table: Any) -> dict[str, Any]:
     enabled = True
     for key, value in table.items():
         if key == "enabled":
-            if not isinstance(value, bool):
-                raise ConfigError(f"{p}: [safety].enabled = {value!r} must be true or false")
-            enabled = value
-        elif key in known:
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ConfigError(f"{p}: [safety].{key} = {value!r} must be a number")
-            values[key] = float(value)
+            enabled = Flag().check(value, str(p), "safety.enabled")
+        elif key in known:  # the ranges are SafetyParams.validate's (swarm_bridge.safety), checked below
+            values[key] = Number().check(value, str(p), f"safety.{key}")
         else:
-            raise ConfigError(f"{p}: [safety].{key} is not a known key; known: {sorted(known | {'enabled'})}")
+            raise ConfigError(f"{p}: unknown key(s) ['safety.{key}']; known keys are "
+                              f"{sorted('safety.' + k for k in known | {'enabled'})}")
     params = SafetyParams(**values)
     try:
         params.validate()
     except ValueError as exc:
-        raise ConfigError(f"{p}: {str(exc).replace('safety.', '[safety].', 1)}") from None
+        raise ConfigError(f"{p}: {exc}") from None  # SafetyParams names the key (safety.<key>) and its range
     return {"safety_enabled": enabled, "safety": params}

@@ -28,7 +28,8 @@ def test_agent_refuses_bad_inputs_clearly(tmp_path):
     assert r.returncode == 2 and "at most 5 followers" in r.stderr
     r = subprocess.run(AGENT + base + ["--policy", "tests/data/policy_smoke", "--tracking-tau", "-0.2"],
                        capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "tracking_tau must be in [0, 5]" in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "key 'tracking_tau': expected a number in [0.0, 5.0] s, got -0.2" in r.stderr
     r = subprocess.run([sys.executable, "-m", "swarm_bridge.launcher", "--world", "nowhere", "--policy",
                         "tests/data/policy_smoke"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "nowhere" in r.stderr

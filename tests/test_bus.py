@@ -100,11 +100,17 @@ def test_agent_config_file_is_validated_with_file_and_key(tmp_path):
     assert cfg["rate_hz"] == 10.0 and cfg["setpoint"] == "velocity"
     bad = tmp_path / "bad.toml"
     bad.write_text("[agent]\nrate_hz = 500\n")
-    with pytest.raises(ConfigError, match=r"bad\.toml: \[agent\]\.rate_hz = 500 must be a number in \[1\.0, 100\.0\]"):
+    with pytest.raises(ConfigError, match=r"bad\.toml: key 'agent\.rate_hz': expected a number in \[1\.0, 100\.0\] Hz, got 500$"):
         load_agent_config(bad)
     bad.write_text("[agent]\nsetpoint = 'position'\n")
     with pytest.raises(ConfigError, match="setpoint"):
         load_agent_config(bad)
     bad.write_text("[agent]\nwhat = 1\n")
-    with pytest.raises(ConfigError, match="not a known key"):
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['agent.what'\]"):
+        load_agent_config(bad)
+    bad.write_text("[agent]\nstale_s = 2.0\nleader_lost_s = 1.0\n")
+    with pytest.raises(ConfigError, match=r"key 'agent.leader_lost_s': expected a number >= agent.stale_s = 2.0, got 1.0"):
+        load_agent_config(bad)
+    bad.write_text("[safety]\nenabled = 'yes'\n[agent]\n")
+    with pytest.raises(ConfigError, match=r"key 'safety.enabled': expected true or false, got 'yes'"):
         load_agent_config(bad)

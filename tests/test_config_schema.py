@@ -43,3 +43,18 @@ def test_the_emulator_flag_and_config_share_one_range():
         EmulatorConfig(speed=0.05).validate()
     with pytest.raises(ConfigError, match="key 'vehicles'"):
         EmulatorConfig(vehicles=0).validate()
+
+
+def test_agent_settings_are_checked_against_the_agent_schema_however_they_came():
+    from swarm_bridge.agent import AgentConfig
+    from swarm_bridge.config import AGENT_SCHEMA, ConfigError as AgentError
+
+    assert AgentError is ConfigError
+    base = dict(uav_id=1, role="leader", connect="udpin:127.0.0.1:14540", policy="p")
+    AgentConfig(**base).validate()
+    for key, bad in (("rate_hz", 500.0), ("stale_s", 0.0), ("on_end", "crash"), ("role", "wingman"), ("uav_id", -1)):
+        with pytest.raises(ConfigError, match=rf"agent config: key '{key}': expected "):
+            AgentConfig(**(base | {key: bad})).validate()
+    with pytest.raises(ConfigError, match="key 'leader_lost_s': expected a number >= stale_s = 2.0"):
+        AgentConfig(**base, stale_s=2.0, leader_lost_s=1.0).validate()
+    assert AGENT_SCHEMA["rate_hz"].describe() == "a number in [1.0, 100.0] Hz"
