@@ -14,12 +14,17 @@ import numpy as np
 
 @dataclass
 class CurriculumConfig:
-    worlds: tuple[str, ...] = ("world1", "world2", "world3", "world4", "world5")
+    """[curriculum]. The defaults are the recipe's (configs/train/acmasac.toml)."""
+
+    # (decision) stages 4 and 5 average the leader's speed-match reward over the followers instead of summing it
+    # (same geometry and metrics as world4 / world5): with the sum, every policy trained there flew off the map
+    # (docs/world.md, Rewards)
+    worlds: tuple[str, ...] = ("world1", "world2", "world3", "world4_meanmatch", "world5_meanmatch")
     window: int = 15
     sr_threshold: float = 0.9
     cv_threshold: float = 0.3
     fkr_threshold: float = 0.8
-    max_episodes_per_stage: tuple[int, ...] = (3000, 3000, 3000, 3000, 6000)
+    max_episodes_per_stage: tuple[int, ...] = (1500, 800, 800, 800, 100000)
     rho_base: float = 0.8
     rho_decay: float = 0.1
     rho_min: float = 0.2

@@ -20,21 +20,29 @@ from sim.worlds import world_path
 
 @dataclass
 class RunConfig:
+    """[run]. The defaults are the recipe's (configs/train/acmasac.toml), so a TOML states only what differs. A
+    resumed run rebuilds its config from the full dict saved with it, so changing a default never changes one."""
+
     seed: int = 1
     profile: str = "extended"
-    num_envs: int = 8
-    updates_per_step: int = 1
-    warmup_transitions: int = 4000
-    max_minutes: float = 150.0
+    num_envs: int = 16  # parallel training episodes
+    updates_per_step: int = 1  # gradient updates per vectorised step (num_envs transitions): UTD = 1/16
+    warmup_transitions: int = 4000  # uniform random actions before the first update (stage 1 only)
+    max_minutes: float = 105.0  # wall-clock budget; the run checkpoints and stops there (resume continues)
     max_updates: int = 0  # 0 = no cap (the smoke test uses a small cap)
     checkpoint_every_s: float = 300.0
     log_every_s: float = 30.0
-    threads: int = 2
-    replay_capacity: int = 50000
+    threads: int = 1
+    replay_capacity: int = 50000  # per stage
     algorithm: str = "acmasac"
-    critic_warmup_updates: int = 1000  # after each stage change, critic-only updates before the actors learn again
-    critic_transfer: str = "reinit"  # at a stage change: "reinit" the critics (the paper) or "keep" them (decision)
-    snapshot_every_s: float = 0.0  # > 0: a policy-only snapshot (actors, temperatures) in snaps/ this often
+    # with critic_transfer = "reinit" only: critic-only updates after each stage change before the actors learn again
+    critic_warmup_updates: int = 3000
+    # at a stage change: "reinit" the critics (the paper) or "keep" them (decision: "reinit" collapsed every
+    # transfer here)
+    critic_transfer: str = "keep"
+    # > 0: a policy-only snapshot (actors, temperatures) in snaps/ this often, scored on validation seeds by
+    # scripts/watch_snapshots.py
+    snapshot_every_s: float = 60.0
     # when the last stage's criteria are met: "stop" the run there (the recipe) or "continue" training on the
     # last world until run.max_updates (a fixed budget, as the method comparison needs; docs/methods.md)
     after_curriculum: str = "stop"

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import json
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -75,7 +74,7 @@ def runs(tmp_path_factory):
 
 # -- configs -----------------------------------------------------------------------------------
 def test_comparison_configs_share_one_budget_and_differ_from_the_recipe_only_where_they_must():
-    recipe = tomllib.loads((CONFIGS / "acmasac.toml").read_text())
+    recipe = load_train_config(CONFIGS / "acmasac.toml").to_dict()
     cfgs = {m: load_train_config(CONFIGS / f"{c}.toml") for m, c in COMPARISON.items()}
     assert {m: c.run.algorithm for m, c in cfgs.items()} == {m: m for m in COMPARISON}
     budget = {(c.run.max_updates, c.run.num_envs, c.run.updates_per_step, c.run.warmup_transitions, c.sac.batch_size,
@@ -84,8 +83,8 @@ def test_comparison_configs_share_one_budget_and_differ_from_the_recipe_only_whe
     for m in ("amasac", "masac", "maddpg"):
         assert cfgs[m].curriculum.worlds == (recipe["curriculum"]["worlds"][-1],)
     for m in ("acmasac", "cmasac"):
-        doc = tomllib.loads((CONFIGS / f"{COMPARISON[m]}.toml").read_text())
-        changed = {(t, k) for t in recipe for k in set(recipe[t]) | set(doc[t]) if recipe[t].get(k) != doc[t].get(k)}
+        doc = cfgs[m].to_dict()  # as loaded: the recipe states only what differs from the dataclass defaults
+        changed = {(t, k) for t in ("run", "sac", "curriculum") for k in recipe[t] if recipe[t][k] != doc[t][k]}
         allowed = {("run", "max_updates"), ("run", "after_curriculum"), ("run", "max_minutes"), ("run", "snapshot_every_s")}
         assert changed - allowed == ({("run", "algorithm")} if m == "cmasac" else set()), changed
     shared = ("gamma", "tau", "lr_actor", "lr_critic", "reward_scale_leader", "reward_scale_follower")

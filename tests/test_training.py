@@ -89,14 +89,11 @@ def test_resume_is_exact(runs):
 
 def test_resume_is_exact_across_stage_changes(tmp_path):
     """Stages capped at one episode: the split point falls after a stage change (critics re-made)."""
-    text = Path(CONFIG).read_text()
-    lines = [("max_episodes_per_stage = [1, 1, 1, 1, 1]" if ln.startswith("max_episodes_per_stage") else ln)
-             for ln in text.splitlines()]
-    cfg = tmp_path / "fast_stages.toml"
-    cfg.write_text("\n".join(lines) + "\n")
+    cfg = CONFIG  # the recipe, its stages capped at one episode below
 
     def run(out, updates, resume=False):
-        argv = ["--config", str(cfg), "--out", str(out), "--smoke", "--max-updates", str(updates), "--set", 'run.critic_transfer="reinit"']
+        argv = ["--config", str(cfg), "--out", str(out), "--smoke", "--max-updates", str(updates), "--set", 'run.critic_transfer="reinit"',
+                "--set", "curriculum.max_episodes_per_stage=[1,1,1,1,1]"]
         assert train.main(argv + (["--resume"] if resume else [])) == 0
         return load(out / train.CHECKPOINT)
 
@@ -315,3 +312,26 @@ def test_shielded_training_flies_and_stores_the_filtered_action(tmp_path):
     got = trainer._shielded(act)
     assert got.dtype == act.dtype and np.allclose(got, expect, atol=1e-6)
     assert not np.allclose(got, act)  # it did act
+
+
+def test_the_recipe_is_the_dataclass_defaults():
+    """configs/train/acmasac.toml states only what differs from the dataclasses: its [run] and [curriculum] are the
+    defaults, which hold the recipe's values (docs/world.md, Learner)."""
+    import dataclasses
+    import tomllib
+
+    from policies.curriculum import CurriculumConfig
+    from policies.train_config import RunConfig
+
+    cfg = load_train_config(CONFIG)
+    assert dataclasses.asdict(cfg.run) == dataclasses.asdict(RunConfig())
+    assert dataclasses.asdict(cfg.curriculum) == dataclasses.asdict(CurriculumConfig())
+    r, c = cfg.run, cfg.curriculum
+    assert (r.num_envs, r.threads, r.critic_transfer, r.snapshot_every_s, r.max_minutes) == (16, 1, "keep", 60.0, 105.0)
+    assert c.worlds == ("world1", "world2", "world3", "world4_meanmatch", "world5_meanmatch")
+    assert c.max_episodes_per_stage == (1500, 800, 800, 800, 100000)
+    assert (cfg.sac.init_alpha, cfg.sac.reward_scale_leader, cfg.sac.reward_scale_follower, cfg.sac.bf16) == (0.05, 0.1, 0.01, True)
+    doc = tomllib.loads(Path(CONFIG).read_text())
+    restated = {t: [k for k, v in doc[t].items() if getattr(cfg_default, k) == v]
+                for t, cfg_default in (("run", RunConfig()), ("curriculum", CurriculumConfig()))}
+    assert restated == {"run": [], "curriculum": []}
