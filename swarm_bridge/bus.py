@@ -156,7 +156,7 @@ class Bus:
         cfg = zenoh_config(self.listen, self.connect, self.multicast, config_file=self.config_file)
         self.session = open_session(cfg, f"uav {self.uav_id}")
         s = self.session
-        # best effort (issue 14): a stream where only the freshest sample counts; across hosts a lost one is not
+        # best effort: a stream where only the freshest sample counts; across hosts a lost one is not
         # waited for, and express sends each at once, so a lost datagram loses one sample (docs/network.md)
         self._pub_obs = s.declare_publisher(self._obs_key, reliability=zenoh.Reliability.BEST_EFFORT, express=True)
         self._pub_status = s.declare_publisher(self._status_key, reliability=zenoh.Reliability.BEST_EFFORT)

@@ -105,8 +105,8 @@ class SitlOptions:
     airframe: str = "unicycle"  # emulator --airframe: the unicycle is the kinematics the policy was trained on
     dynamics: tuple[str, ...] = ()  # further emulator flags: --velocity-tau, --wind-* (see emulator_dynamics_argv)
     safety: str = "on"  # the agents' separation filter (swarm-agent --safety)
-    hosts: str = "local"  # issue 14: "netns": every vehicle and the ground station on a host (namespace) of its own
-    net_config: Path | None = None  # issue 14: the --hosts netns TOML (swarm_bridge.netsitl.NetConfig)
+    hosts: str = "local"  # "netns": every vehicle and the ground station on a host (namespace) of its own
+    net_config: Path | None = None  # the --hosts netns TOML (swarm_bridge.netsitl.NetConfig)
     tracking_tau: float = 0.0  # s: the agents' velocity-lag compensation (swarm-agent --tracking-tau); 0: none
 
 
@@ -121,8 +121,8 @@ class EpisodeResult:
     agent_failsafes: list[str] = field(default_factory=list)
     start_speeds: list[float] = field(default_factory=list)
     safety: dict[str, int] = field(default_factory=dict)  # the agents' filter counts, summed: ticks, interventions, infeasible
-    agent_states: dict[str, dict] = field(default_factory=dict)  # issue 14: each agent's last status, abridged
-    extra: dict[str, Any] = field(default_factory=dict)  # issue 14: what a subclass adds (swarm_bridge.netsitl)
+    agent_states: dict[str, dict] = field(default_factory=dict)  # each agent's last status, abridged
+    extra: dict[str, Any] = field(default_factory=dict)  # what a subclass adds (swarm_bridge.netsitl)
 
     def to_dict(self) -> dict[str, Any]:
         d = {"index": self.index, "seed": self.seed, "wall_s": round(self.wall_s, 2), "error": self.error,
@@ -223,7 +223,7 @@ class SitlRun:
                                               ep_dir / f"agent{v['sysid']}.log"))
         return agents
 
-    # ---- where the processes run (issue 14: swarm_bridge.netsitl overrides these for --hosts netns) --------------
+    # ---- where the processes run (swarm_bridge.netsitl overrides these for --hosts netns) --------------
     def _emulator_argv(self, argv: list[str]) -> list[str]:
         return argv
 
@@ -312,7 +312,7 @@ class SitlRun:
             next_repeat = time.monotonic() + MISSION_REPEAT_S
             while time.monotonic() < held_deadline and not all(
                     statuses.get(i, {}).get("state") in ("holding", "landing") for i in ids):
-                if time.monotonic() >= next_repeat:  # issue 14: on a lossy link one "end" may not arrive
+                if time.monotonic() >= next_repeat:  # on a lossy link one "end" may not arrive
                     self.gs.publish(Mission(mission_seq + 1, "end", goal))
                     next_repeat = time.monotonic() + MISSION_REPEAT_S
                 time.sleep(0.05)
@@ -495,7 +495,7 @@ def main(argv: list[str] | None = None) -> int:
         opts.keys = Path(a.keys) if a.keys else None
         opts.zenoh_config = Path(a.zenoh_config) if a.zenoh_config else None
         opts.hosts, opts.net_config = a.hosts, Path(a.net_config) if a.net_config else None
-        if a.hosts == "netns":  # issue 14
+        if a.hosts == "netns":  # docs/network.md
             from swarm_bridge.netsitl import NetSitlRun
             run = NetSitlRun(opts)
         elif a.net_config:

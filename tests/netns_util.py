@@ -1,0 +1,113 @@
+"""Helpers of the `--hosts netns` tests: start swarm-sitl across namespaces, watch what it started, and list what a
+run left behind (namespaces, veth ends in this namespace, processes)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from swarm_bridge.netns import PREFIX, our_namespaces
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "policies" / "pretrained" / "acmasac"
+WORLD = Path(__file__).parent / "data" / "netns_world.toml"  # three vehicles, collisions off: runs to its cap
+
+needs_netns = pytest.mark.skipif(
+    sys.platform != "linux" or os.geteuid() != 0 or shutil.which("ip") is None,
+    reason="--hosts netns needs Linux, root and iproute2")
+
+
+def sitl_cmd(out: Path, net_toml: str | None, steps: int, speed: float = 5.0, episodes: int = 1,
+             world: Path | str = WORLD, extra: tuple[str, ...] = ()) -> list[str]:
+    cmd = [sys.executable, "-m", "swarm_bridge.launcher", "--hosts", "netns", "--world", str(world), "--policy",
+           str(SHIPPED), "--episodes", str(episodes), "--episode-steps", str(steps), "--speed", str(speed),
+           "--out", str(out), "--no-plots", *extra]
+    if net_toml is not None:
+        path = out.parent / f"{out.name}_net.toml"
+        path.write_text(net_toml)
+        cmd += ["--net-config", str(path)]
+    return cmd
+
+
+def start(cmd: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+
+
+def descendants(pid: int) -> set[int]:
+    parents: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parents[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    out, frontier = set(), {pid}
+    while frontier:
+        frontier = {c for c, p in parents.items() if p in frontier} - out
+        out |= frontier
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def wait_for(pred, timeout_s: float, what: str, proc: subprocess.Popen | None = None):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = pred()
+        if v:
+            return v
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"swarm-sitl exited ({proc.returncode}) before {what}:\n{proc.stdout.read()[-3000:]}")
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def truth_steps(out: Path) -> int:
+    logs = list(out.glob("episodes/*/truth.jsonl"))
+    if not logs:
+        return 0
+    return sum(1 for line in logs[0].read_text().splitlines() if '"vehicles"' in line)
+
+
+def leftovers(run_id: int, seen_pids: set[int]) -> dict[str, list]:
+    """What a finished run left: its namespaces, veth ends named like ours in this namespace, live processes (of
+    those seen while it ran, and its reaper)."""
+    names = [n for n in our_namespaces() if n.startswith(f"{PREFIX}{run_id}-")]
+    links = subprocess.run(["ip", "-o", "link"], capture_output=True, text=True).stdout
+    ours = [ln.split(":")[1].strip() for ln in links.splitlines() if ln.split(":")[1].strip().startswith("sb-")]
+    procs = sorted(p for p in seen_pids if alive(p))
+    procs += [int(d.name) for d in Path("/proc").iterdir() if d.name.isdigit()
+              and f"swarm_bridge.netns reap --run-id {run_id} " in cmdline(int(d.name))]
+    return {"namespaces": names, "links": ours, "processes": procs}
+
+
+def wait_clean(run_id: int, seen_pids: set[int], timeout_s: float = 15.0) -> dict[str, list]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        left = leftovers(run_id, seen_pids)
+        if not any(left.values()) or time.monotonic() > deadline:
+            return left
+        time.sleep(0.2)
+
+
+def summary(out: Path) -> dict:
+    return json.loads((out / "summary.json").read_text())
