@@ -1,17 +1,21 @@
 """The shipped policy on dynamics it was not trained on: the same episodes in the batched simulator (the kinematics
 it was trained on), through SITL on the unicycle airframe (the same kinematics over MAVLink: the baseline of this
 run), and through SITL on the multirotor airframe with a velocity time constant of 0.3 s and 0.6 s, and with 3 m/s
-of wind plus gusts. SR, FKR and the minimum vehicle separation per condition, as a table, a JSON and a PNG.
+of wind plus gusts; and the same multirotor conditions with the agents' lag-compensated setpoints (--tracking-tau, the
+fix this benchmark measures). SR, FKR and the minimum vehicle separation per condition, as a table, a JSON and a PNG.
 
     .venv/bin/python benchmarks/robustness_dynamics.py --policy policies/pretrained/acmasac --world world5 \
-        --episodes 20 --speed 5 [--seed 0] [--safety off|on] [--out runs/robustness_dynamics] [--conditions ...]
+        --episodes 20 --speed 5 [--seed 0] [--safety off|on] [--out runs/robustness_dynamics] [--conditions ...] \
+        [--reuse]
 
 Each SITL condition is one swarm-sitl run (emulator + one agent process per vehicle + Zenoh) over the episode seeds
 swarm-eval flies for --seed, so every condition flies the very same spawns. The wind blows from 045 degrees (against
 world5's south-west to north-east missions), steady 3 m/s plus gusts of 1.5 m/s standard deviation per axis with a
 2 s correlation time, seeded per episode by the episode seed. --safety runs the agents' separation filter on both
 sides (swarm-eval --safety, swarm-sitl --safety); off by default, so the figures are the policy's own. Writes
-OUT/robustness_dynamics.json and .png; the last stdout line is the JSON object of the figures."""
+OUT/robustness_dynamics.json and .png; the last stdout line is the JSON object of the figures. --reuse takes a SITL
+condition's OUT/CONDITION/summary.json from an earlier run instead of flying it again, when that run flew the same
+policy folder, world, seed, safety setting and number of episodes (a long table can be completed over sessions)."""
 
 from __future__ import annotations
 
@@ -33,6 +37,13 @@ CONDITIONS: dict[str, tuple[str, list[str]]] = {  # name -> (description, swarm-
     "mr_tau0.6": ("SITL, multirotor, tau 0.6 s", ["--airframe", "multirotor", "--velocity-tau", "0.6"]),
     "mr_tau0.3_wind3": ("SITL, multirotor, tau 0.3 s, wind 3 m/s + gusts",
                         ["--airframe", "multirotor", "--velocity-tau", "0.3", *WIND]),
+    # the fix: the agents' setpoints invert the velocity lag (swarm-sitl --tracking-tau, swarm_bridge.setpoints)
+    "mr_tau0.3_comp": ("SITL, multirotor, tau 0.3 s, lag-compensated setpoints",
+                       ["--airframe", "multirotor", "--velocity-tau", "0.3", "--tracking-tau", "0.3"]),
+    "mr_tau0.6_comp": ("SITL, multirotor, tau 0.6 s, lag-compensated setpoints",
+                       ["--airframe", "multirotor", "--velocity-tau", "0.6", "--tracking-tau", "0.6"]),
+    "mr_tau0.3_wind3_comp": ("SITL, multirotor, tau 0.3 s, wind 3 m/s + gusts, lag-compensated setpoints",
+                             ["--airframe", "multirotor", "--velocity-tau", "0.3", "--tracking-tau", "0.3", *WIND]),
 }
 
 
@@ -42,6 +53,19 @@ def sim_condition(policy: str, world: str, episodes: int, seed: int, safety: boo
                           safety=SafetyParams() if safety else None)
     summary["wall_s"] = round(time.monotonic() - t0, 1)
     return summary
+
+
+def reusable(out: Path, policy: str, world: str, episodes: int, seed: int, safety: bool) -> dict | None:
+    """An earlier run's summary of this condition, if it flew the same episodes of the same policy."""
+    path = out / "summary.json"
+    if not path.exists():
+        return None
+    s = json.loads(path.read_text())
+    cfg = s.get("config", {})
+    same = (Path(str(cfg.get("policy", s.get("policy", "")))).resolve() == Path(policy).resolve()
+            and cfg.get("world", s.get("world")) == world and s.get("episodes") == episodes
+            and cfg.get("seed", s.get("seed")) == seed and (s.get("safety") or {}).get("enabled") == safety)
+    return s if same else None
 
 
 def sitl_condition(policy: str, world: str, episodes: int, seed: int, speed: float, safety: bool, flags: list[str],
@@ -110,6 +134,8 @@ def main() -> None:
     ap.add_argument("--out", default="runs/robustness_dynamics")
     ap.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS))
     ap.add_argument("--safety", choices=("off", "on"), default="off", help="the separation filter on both sides")
+    ap.add_argument("--reuse", action="store_true", help="take SITL conditions already flown into OUT (same policy, "
+                                                          "world, seed, safety, episodes) instead of flying them again")
     a = ap.parse_args()
     safety = a.safety == "on"
     if a.episodes < 1:
@@ -124,7 +150,9 @@ def main() -> None:
         if name == "sim":
             s = sim_condition(a.policy, a.world, a.episodes, a.seed, safety)
         else:
-            s = sitl_condition(a.policy, a.world, a.episodes, a.seed, a.speed, safety, CONDITIONS[name][1], out / name)
+            s = reusable(out / name, a.policy, a.world, a.episodes, a.seed, safety) if a.reuse else None
+            if s is None:
+                s = sitl_condition(a.policy, a.world, a.episodes, a.seed, a.speed, safety, CONDITIONS[name][1], out / name)
         r = row(name, s)
         ref = rows[0] if rows else r
         r["sr_vs_sim_pp"] = None if r["sr"] is None else round(100.0 * (r["sr"] - ref["sr"]), 1)
