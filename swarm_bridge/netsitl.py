@@ -44,6 +44,11 @@ from swarm_bridge.truthlog import TruthLog
 FAULT_KINDS = ("cut", "router_restart", "gs_down")
 LINK_KEYS = ("loss", "delay_ms", "jitter_ms", "reorder", "loss_on", "rate_kbit")
 HOST_ROUTER = "tcp/127.0.0.1:7447"  # a host's own router, on that host's loopback (routers = "host")
+# UDP has no connection to lose: a session whose peer vanished (a router killed, a link cut) ends only when its
+# lease runs out. Zenoh's 10 s default would keep a swarm on a dead router for 10 s; 3 s, with keep-alives every
+# 0.75 s, still rides out the longest burst of loss the relay makes at 50 % (docs/network.md)
+LEASE_MS = 3000
+RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 class NetConfigError(ValueError):
@@ -288,9 +293,10 @@ class NetSitlRun(SitlRun):
         return {"mode": self.net.agent_mode,
                 "connect": {"endpoints": [endpoint],
                             # wait for the router for ever, and come back to it after it restarts
-                            "timeout_ms": -1, "exit_on_failure": False},
+                            "timeout_ms": -1, "exit_on_failure": False, "retry": RETRY},
                 "listen": {"endpoints": []},  # a peer listens nowhere: its only way out is the router
-                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}}}
+                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+                "transport": {"link": {"tx": {"lease": LEASE_MS}}}}
 
     # ---- SitlRun's hooks --------------------------------------------------------------------------------------
     def _open_ground_station(self) -> GroundStation:

@@ -26,6 +26,9 @@ def router_config(listen: list[str], connect: list[str]) -> zenoh.Config:
     # a router that connects to another keeps retrying for ever: the other one may restart
     cfg.insert_json5("connect/timeout_ms", "-1")
     cfg.insert_json5("connect/exit_on_failure", "false")
+    cfg.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000,
+                                                  "period_increase_factor": 2}))
+    cfg.insert_json5("transport/link/tx/lease", "3000")  # as the clients' (swarm_bridge.netsitl.LEASE_MS)
     return cfg
 
 
