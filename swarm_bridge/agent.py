@@ -32,7 +32,8 @@ from sim.contract import DT, FOLLOWER, LEADER, SENSOR_RANGE
 from swarm_bridge.auth import BusAuth
 from swarm_bridge.bus import Bus
 from swarm_bridge.config import check_agent
-from swarm_bridge.link import LinkError, MavLink, SigningConfig, mavlink
+from swarm_bridge.link import LinkError, MavLink, SigningConfig
+from swarm_bridge.mavlink_dialect import mavlink, result_name
 from swarm_bridge.payload import (FLAG_HOLDING, FLAG_NO_MISSION, FLAG_POLICY, FLAG_SENSOR_STALE, Mission, ObsSample)
 from swarm_bridge.policy import OnboardPolicy, follower_z, leader_z
 from swarm_bridge.safety import InterventionStats, SafetyParams, filter_actions
@@ -40,7 +41,6 @@ from swarm_bridge.setpoints import ActionRefused, to_setpoint
 
 ROLE_NAMES = {"leader": LEADER, "follower": FOLLOWER}
 STATUS_PERIOD_S = 0.1  # wall: periodic statuses at most 10 Hz, whatever the emulator's speed
-RESULT_ACCEPTED = 0
 
 
 class State(str, enum.Enum):
@@ -335,9 +335,8 @@ class Agent:
 
     async def _require(self, coro, what: str) -> None:
         result = await coro
-        if result != RESULT_ACCEPTED:
-            from swarm_bridge.link import RESULT_NAMES
-            raise LinkError(f"{what} refused by the flight controller: {RESULT_NAMES.get(result, result)}")
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise LinkError(f"{what} refused by the flight controller: {result_name(result)}")
 
     def _takeoff_done(self, family: str) -> bool:
         st = self.link.state

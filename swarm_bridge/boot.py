@@ -15,10 +15,10 @@ from __future__ import annotations
 
 from typing import Any
 
+from swarm_bridge.mavlink_dialect import mavlink
+
 BACKSTEP_MS = 500.0
 TIME_FIELDS = {"ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "SYSTEM_TIME"}
-MAV_STATE_BOOT = 1
-MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 
 class BootMonitor:
@@ -40,12 +40,12 @@ class BootMonitor:
         if kind == "HEARTBEAT":
             self.heartbeats += 1
             status = int(getattr(msg, "system_status", 0))
-            if status == MAV_STATE_BOOT and self._up:
+            if status == mavlink.MAV_STATE_BOOT and self._up:
                 self._up = False
                 return self._reboot("the heartbeat reports MAV_STATE_BOOT")
-            if status != MAV_STATE_BOOT:
+            if status != mavlink.MAV_STATE_BOOT:
                 self._up = True
-            if self.expect_armed and not int(msg.base_mode) & MAV_MODE_FLAG_SAFETY_ARMED:
+            if self.expect_armed and not int(msg.base_mode) & mavlink.MAV_MODE_FLAG_SAFETY_ARMED:
                 self.expect_armed = False
                 return self._reboot("the vehicle disarmed without being asked to")
             return None

@@ -11,28 +11,20 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 import time
 from dataclasses import dataclass
 from typing import Callable
 
-os.environ["MAVLINK20"] = "1"  # MAVLink 2 framing (docs/mavlink.md); pymavlink reads this at import
+from sim.emulator.signing import load_key  # (one key-file format for the emulator and the agent)
+from swarm_bridge.boot import BootMonitor
+from swarm_bridge.mavlink_dialect import mavlink, mavutil
+from swarm_bridge.modes import AutopilotFamily
+from swarm_bridge.setpoints import Setpoint
+from swarm_bridge.telemetry import VehicleState
+from swarm_bridge.transport import PinnedUdp, TransportCounters, install_signing, refresh_signing_clock
 
-from pymavlink import mavutil  # noqa: E402
-
-from sim.emulator.signing import load_key  # noqa: E402  (one key-file format for the emulator and the agent)
-from swarm_bridge.boot import BootMonitor  # noqa: E402
-from swarm_bridge.modes import AutopilotFamily  # noqa: E402
-from swarm_bridge.setpoints import Setpoint  # noqa: E402
-from swarm_bridge.telemetry import VehicleState  # noqa: E402
-from swarm_bridge.transport import PinnedUdp, TransportCounters, install_signing, refresh_signing_clock  # noqa: E402
-
-mavlink = mavutil.mavlink
-AUTOPILOT_COMPONENT = 1
-ONBOARD_COMPONENT = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
-RESULT_ACCEPTED, RESULT_TEMPORARILY_REJECTED, RESULT_IN_PROGRESS = 0, 1, 5
-RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED", 5: "IN_PROGRESS",
-                6: "CANCELLED"}
+AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
+ONBOARD_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 HANDLERS = {"HEARTBEAT": "on_heartbeat", "SYS_STATUS": "on_sys_status", "EXTENDED_SYS_STATE": "on_extended_sys_state",
             "LOCAL_POSITION_NED": "on_local_position", "ATTITUDE": "on_attitude",
             "GLOBAL_POSITION_INT": "on_global_position", "OBSTACLE_DISTANCE": "on_obstacle_distance",
@@ -231,7 +223,7 @@ class MavLink:
                 self.on_local_position(arrived)
         elif kind == "COMMAND_ACK":
             fut = self._acks.get(msg.command)
-            if fut is not None and not fut.done() and msg.result != RESULT_IN_PROGRESS:
+            if fut is not None and not fut.done() and msg.result != mavlink.MAV_RESULT_IN_PROGRESS:
                 fut.set_result(int(msg.result))
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
@@ -287,7 +279,7 @@ class MavLink:
                 continue
             finally:
                 self._acks.pop(command, None)
-            if result != RESULT_TEMPORARILY_REJECTED:
+            if result != mavlink.MAV_RESULT_TEMPORARILY_REJECTED:
                 return result
             await asyncio.sleep(timeout_s / 2)
         if result is None:

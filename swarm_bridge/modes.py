@@ -7,10 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-AUTOPILOT_ARDUPILOT = 3
-AUTOPILOT_PX4 = 12
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_SAFETY_ARMED = 128
+from swarm_bridge.mavlink_dialect import mavlink
 
 
 def _px4(main: int, sub: int = 0) -> int:
@@ -48,8 +45,8 @@ class AutopilotFamily:
         except KeyError:
             raise ValueError(f"{self.name} has no mode {mode!r}; known: {sorted(self.modes)}") from None
         if self.name == "px4":
-            return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float((custom >> 16) & 0xFF), float((custom >> 24) & 0xFF)
-        return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(custom), 0.0
+            return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float((custom >> 16) & 0xFF), float((custom >> 24) & 0xFF)
+        return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(custom), 0.0
 
 
 PX4 = AutopilotFamily("px4", PX4_MODES, "OFFBOARD", "HOLD", "LAND", takeoff_in_setpoint_mode=False,
@@ -60,9 +57,9 @@ ARDUPILOT = AutopilotFamily("ardupilot", ARDUCOPTER_MODES, "GUIDED", "BRAKE", "L
 
 
 def family_for(autopilot: int) -> AutopilotFamily:
-    """The family of a HEARTBEAT.autopilot value (MAV_AUTOPILOT_PX4 = 12, ARDUPILOTMEGA = 3)."""
-    if autopilot == AUTOPILOT_PX4:
+    """The family of a HEARTBEAT.autopilot value (MAV_AUTOPILOT_PX4 or MAV_AUTOPILOT_ARDUPILOTMEGA)."""
+    if autopilot == mavlink.MAV_AUTOPILOT_PX4:
         return PX4
-    if autopilot == AUTOPILOT_ARDUPILOT:
+    if autopilot == mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA:
         return ARDUPILOT
     raise ValueError(f"autopilot type {autopilot} is neither PX4 (12) nor ArduPilot (3): the agent cannot fly it")

@@ -12,15 +12,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.contract import (OBSTACLE_SECTORS, SECTOR_WIDTH_DEG, SENSOR_RANGE, ned_to_world, reading_from_sectors,
-                          wrap_angle)
-from swarm_bridge.modes import AutopilotFamily, MAV_MODE_FLAG_SAFETY_ARMED, family_for
+from sim.contract import (MAV_DISTANCE_NONE, OBSTACLE_SECTORS, SECTOR_WIDTH_DEG, SENSOR_RANGE, ned_to_world,
+                          reading_from_sectors, wrap_angle)
+from swarm_bridge.mavlink_dialect import mavlink
+from swarm_bridge.modes import AutopilotFamily, family_for
 
-SENSOR_GPS = 0x20
-SENSOR_PREARM_CHECK = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK: is_armable (docs/mavlink.md)
-LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
-MAV_FRAME_BODY_FRD = 12
-MAV_DISTANCE_NONE = 65535
+# MAV_SYS_STATUS_PREARM_CHECK is is_armable (docs/mavlink.md); a position estimate needs the GPS too
+ARMABLE_SENSORS = mavlink.MAV_SYS_STATUS_PREARM_CHECK | mavlink.MAV_SYS_STATUS_SENSOR_GPS
 
 
 @dataclass
@@ -64,12 +62,12 @@ class VehicleState:
     @property
     def healthy(self) -> bool:
         """Armable (PREARM_CHECK healthy) with a healthy GPS, as MAVSDK's is_armable / is_global_position_ok."""
-        need = SENSOR_PREARM_CHECK | SENSOR_GPS
+        need = ARMABLE_SENSORS
         return (self.sensors_health & need) == need and (self.sensors_present & need) == need
 
     @property
     def airborne(self) -> bool:
-        return self.landed_state == LANDED_IN_AIR
+        return self.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
 
     def world_state(self) -> np.ndarray:
         """[x, y, v, psi] as the contract's observation functions take it."""
@@ -87,7 +85,7 @@ class VehicleState:
         if self.family is None:
             self.family = family_for(m.autopilot)
         self.heartbeats += 1
-        self.armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        self.armed = bool(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         self.custom_mode = int(m.custom_mode)
         self.mode = self.family.mode_name(self.custom_mode)
 
@@ -117,7 +115,8 @@ class VehicleState:
 
     def on_distance_sensor(self, m) -> None:
         """A single-beam rangefinder pointing along a yaw rotation (MAV_SENSOR_ROTATION_NONE .. YAW_315)."""
-        if not 0 <= m.orientation <= 7 or m.current_distance >= MAV_DISTANCE_NONE:
+        yaw_rotation = mavlink.MAV_SENSOR_ROTATION_NONE <= m.orientation <= mavlink.MAV_SENSOR_ROTATION_YAW_315
+        if not yaw_rotation or m.current_distance >= MAV_DISTANCE_NONE:
             return
         rng = m.current_distance / 100.0
         t = m.time_boot_ms

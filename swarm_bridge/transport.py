@@ -19,7 +19,7 @@ import types
 from dataclasses import dataclass
 from typing import Callable
 
-from pymavlink import mavutil
+from swarm_bridge.mavlink_dialect import mavutil  # MAVLink 2 framing, set before pymavlink loads
 
 mavlink = mavutil.mavlink
 MAX_DATAGRAM = 65_535
