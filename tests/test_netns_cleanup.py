@@ -18,17 +18,29 @@ from swarm_bridge.netns import PREFIX, our_namespaces
 from swarm_bridge.netsitl import NetConfig, NetConfigError
 
 
+def _all_flying(out) -> bool:
+    """Every agent heard the mission go active (so the bus carried it, and READY needed the leader heard)."""
+    logs = list(out.glob("episodes/*/agent*.log"))
+    return len(logs) == 3 and all("active, goal" in p.read_text(errors="replace") for p in logs)
+
+
+# the second layout (a router on every host, agents as Zenoh peers) flies in the SIGTERM case
+LAYOUTS = {"sigint": "", "sigterm": "[net]\nrouters = \"host\"\nagent_mode = \"peer\"\n", "crash": ""}
+
+
 @needs_netns
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL], ids=["sigint", "sigterm", "crash"])
 def test_nothing_left_after_a_signal_mid_flight(tmp_path, sig):
     out = tmp_path / "run"
-    proc = start(sitl_cmd(out, "[net.link]\nloss = 0.1\ndelay_ms = 20.0\n", steps=3000))
+    layout = LAYOUTS[{signal.SIGINT: "sigint", signal.SIGTERM: "sigterm", signal.SIGKILL: "crash"}[sig]]
+    proc = start(sitl_cmd(out, layout + "[net.link]\nloss = 0.1\ndelay_ms = 20.0\n", steps=3000))
     try:
         topo = wait_for(lambda: (out / "netns.json").exists() and json.loads((out / "netns.json").read_text()),
                         60, "the topology", proc)
-        wait_for(lambda: truth_steps(out) >= 5, 120, "the flight", proc)
+        wait_for(lambda: truth_steps(out) >= 5 and _all_flying(out), 120, "the flight", proc)
         seen = descendants(proc.pid)
-        assert len(seen) >= 6, seen  # reaper, router, relay, emulator, three agents (and their `ip netns exec`s)
+        # reaper, router, relay, emulator, three agents (and with routers = "host" one router per host)
+        assert len(seen) >= (10 if layout else 6), seen
         assert len([n for n in our_namespaces() if n.startswith(f"{PREFIX}{topo['run_id']}-")]) == 6
         proc.send_signal(sig)
         proc.wait(60)
