@@ -23,6 +23,8 @@ agent_mode = "client"
 [net.link]
 loss = 0.1
 delay_ms = 50.0
+[net.links.gs]
+rate_kbit = 4000.0   # the ground station's link also rate-limited (a tbf qdisc), with [net.link]'s loss and delay
 """
 STEPS = 150
 
@@ -81,6 +83,14 @@ def test_three_vehicles_across_namespaces_through_a_lossy_delayed_router(tmp_pat
             assert emu_socks & _udp_inodes(hosts[v]["netns"]), f"no emulator socket in {v}"
         assert not emu_socks & _udp_inodes(None), "an emulator socket is bound in the launcher's namespace"
 
+        # the rate limit is a tbf qdisc on both ends of the ground station's link, and only there
+        for ns, dev in ((hosts["gs"]["netns"], "sb-up"), (topo["router_ns"], hosts["gs"]["router_if"])):
+            qd = subprocess.run(["tc", "-n", ns, "qdisc", "show", "dev", dev], capture_output=True, text=True).stdout
+            assert "tbf" in qd and "rate 4Mbit" in qd, qd
+        qd = subprocess.run(["tc", "-n", hosts["v1"]["netns"], "qdisc", "show", "dev", "sb-up"],
+                            capture_output=True, text=True).stdout
+        assert "tbf" not in qd, qd
+
         # a host reaches the router's end of its own link and nothing else: no route to another host
         with in_netns(hosts["v1"]["netns"]):
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -110,6 +120,7 @@ def test_three_vehicles_across_namespaces_through_a_lossy_delayed_router(tmp_pat
     # the links really lost about a tenth of the datagrams Zenoh's best-effort channel carried, on every link
     relay = doc["net"]["relay"]["links"]
     assert set(relay) == {"gs", "v1", "v2", "v3"}
+    assert all(relay[h]["impairment"]["loss"] == 0.1 and relay[h]["impairment"]["delay_ms"] == 50.0 for h in relay)
     for name in ("v1", "v2", "v3"):
         both = [relay[name][d] for d in ("to_router", "to_host")]
         lossy = sum(d["seen"] - d["reliable"] for d in both)
