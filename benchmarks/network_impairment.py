@@ -158,9 +158,12 @@ def main(argv: list[str] | None = None) -> int:
     # the conditions the bar reads first, then the loss axis at 50 ms, then the rest
     grid = [(l_, d) for d in a.delays for l_ in a.losses]
     grid.sort(key=lambda c: (c != (0.0, 0.0), c != (0.2, 50.0), c[1] != 50.0, c[1], c[0]))
-    todo = [] if a.sim_only else [c for c in grid if not have(*c)]
-    print(f"{len(grid) - len(todo)} of {len(grid)} conditions already measured; flying {len(todo)} "
-          f"({len(todo) * a.episodes} episodes)", flush=True)
+    todo = [c for c in grid if not have(*c)]
+    print(f"{len(grid) - len(todo)} of {len(grid)} conditions already measured; "
+          + ("the simulator's side only" if a.sim_only else f"flying {len(todo)} ({len(todo) * a.episodes} episodes)"),
+          flush=True)
+    if a.sim_only:
+        todo = []
     t0 = time.monotonic()
     for k, (loss, delay) in enumerate(todo):
         res = sitl_condition(a, loss, delay, Path(a.out) / f"loss{loss:g}_delay{delay:g}", k * a.episodes,
