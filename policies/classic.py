@@ -41,6 +41,7 @@ from policies import rrtstar
 from sim.contract import (
     AIRSPACE_X, AIRSPACE_Y, COLLISION_RADIUS, FOLLOWER_LIMITS, GOAL_RADIUS, LEADER_LIMITS, RoleLimits, wrap_angle,
 )
+from sim.policy_runtime import teammate_views
 
 # (along the leader's heading, to its left) in metres, for follower slots 0..4; beyond, a column behind.
 FORMATION_SLOTS = np.array([[-15.0, 15.0], [-15.0, -15.0], [-30.0, 25.0], [-30.0, -25.0], [-40.0, 0.0]])
@@ -169,12 +170,7 @@ class ClassicPolicy:
         e_idx, i_idx = np.nonzero(fm)
         if e_idx.size == 0:
             return out
-        others_idx = np.array([[j for j in range(F) if j != i] for i in range(F)], dtype=np.int64).reshape(F, F - 1)
-        z_others = zf[:, others_idx]  # (E, F, F - 1, D)
-        others_mask = fm[:, others_idx]
-        if follower_view_mask is not None:
-            others_mask = others_mask & np.take_along_axis(follower_view_mask, np.broadcast_to(others_idx, (E, F, F - 1)), axis=2)
-        lv = np.ones((E, F), bool) if follower_leader_valid is None else np.asarray(follower_leader_valid, bool)
+        z_others, others_mask, lv = teammate_views(zf, fm, follower_view_mask, follower_leader_valid)
         out[e_idx, 1 + i_idx] = self._followers(zf[e_idx, i_idx], zl[e_idx], z_others[e_idx, i_idx], others_mask[e_idx, i_idx],
                                                 lv[e_idx, i_idx], e_idx, i_idx)
         return out

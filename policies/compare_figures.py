@@ -56,12 +56,8 @@ def plot_metrics_bars(doc: dict, path: str | Path) -> Path:
     axes[0].legend(fontsize=7, ncol=min(len(methods), 4), loc="lower left")
     axes[-1].set_xticks(x, worlds)
     st = doc["settings"]
-    fig.suptitle(f"{st['episodes']} episodes per world, evaluation seed {st['eval_seed']}: mean across training seeds, "
-                 "95% t interval across seeds (one seed or a classic controller: the per-episode 95% CI)", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path, f"{st['episodes']} episodes per world, evaluation seed {st['eval_seed']}: mean across training "
+                 "seeds, 95% t interval across seeds (one seed or a classic controller: the per-episode 95% CI)")
 
 
 def _smoothed(x: np.ndarray, y: np.ndarray, grid: np.ndarray, window: int) -> np.ndarray:
@@ -99,10 +95,7 @@ def plot_training_rewards(doc: dict, path: str | Path, window: int = 50, methods
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title("Training reward: AC-MASAC (curriculum) against A-MASAC (world5 only)")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _draw_episode(ax, tr, title: str) -> None:
@@ -140,8 +133,14 @@ def plot_world5_trajectories(doc: dict, found: dict[str, dict[str, Any]], seed: 
         tr = trajs[0]
         who = LABELS[m] + ("" if s == CLASSIC_SEED else f" (seed {s})")
         _draw_episode(ax, tr, f"{who}: {tr.outcome_name}, {tr.steps} steps")
-    fig.suptitle(f"world5, evaluation seed {seed}, episode 0 (seed {trajs[0].seed}): leader blue, followers green, "
-                 "obstacles red (collision radius, track dotted), goal green", fontsize=8)
+    return _save(fig, path, f"world5, evaluation seed {seed}, episode 0 (seed {trajs[0].seed}): leader blue, followers "
+                 "green, obstacles red (collision radius, track dotted), goal green")
+
+
+def _save(fig, path: Path, title: str | None = None) -> Path:
+    """Title (small, above every panel), lay out, write and close a figure; returns its path."""
+    if title is not None:
+        fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -25,6 +25,7 @@ from sim.env import BatchedSwarmEnv
 from sim.metrics import EpisodeCollector
 from sim.policy_runtime import OnnxSwarmPolicy
 from sim.recorder import TrajectoryRecorder
+from sim.config_schema import one_line, refuse
 from swarm_bridge.safety import InterventionStats, SafetyParams, filter_swarm
 
 eval_seeds = eval_slot_seeds
@@ -180,13 +181,8 @@ def format_table(rows: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
-
-
 def _fail(message: str) -> int:
-    print(f"swarm-eval: {message}", file=sys.stderr)
-    return 2
+    return refuse("swarm-eval", message)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -214,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         policy = load_policy(args.policy)
     except Exception as exc:  # a truncated ONNX graph, a corrupt checkpoint, a bad manifest: say which, in one line
-        return _fail(f"cannot load policy {args.policy}: {_one_line(exc)}")
+        return _fail(f"cannot load policy {args.policy}: {one_line(exc)}")
     worlds = [w for w in args.world.split(",") if w]
     overrides = {"obstacle_motion": "static"} if args.static_obstacles else {}
     if args.paper_world:
@@ -226,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
             summary, trajs = evaluate(policy, w, args.episodes, args.seed, args.p_drop, args.drop_mode,
                                       overrides=overrides, safety=SafetyParams() if args.safety == "on" else None)
         except ValueError as exc:  # an unknown world, a bad world file or option (ConfigError is a ValueError)
-            return _fail(_one_line(exc))
+            return _fail(one_line(exc))
         summary["policy"] = str(args.policy)
         results[Path(w).stem] = summary
         trajectories[Path(w).stem] = trajs

@@ -25,6 +25,7 @@ from policies.methods import learner_from_state
 from sim.contract import AIRSPACE_X, AIRSPACE_Y, FOLLOWER_LIMITS, LEADER_LIMITS, SENSOR_RANGE, obs_dim
 from sim.policy_manifest import FOLLOWER_INPUTS, LEADER_INPUTS, MANIFEST_NAME, build_manifest, load_manifest
 from sim.policy_runtime import OnnxSwarmPolicy
+from sim.config_schema import one_line, refuse
 
 OPSET = 17
 PARITY_ATOL = 1e-4
@@ -162,13 +163,8 @@ def export_policy(checkpoint: str | Path, out: str | Path, evaluation: dict | No
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
-
-
 def _fail(message: str) -> int:
-    print(f"swarm-export: {message}", file=sys.stderr)
-    return 2
+    return refuse("swarm-export", message)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -182,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         state = load(args.checkpoint)  # read once up front so a corrupt file is named as such, not a traceback
     except Exception as exc:  # torch.load: UnpicklingError, EOFError, RuntimeError for a truncated zip, ...
-        return _fail(f"--checkpoint {args.checkpoint}: cannot read it ({_one_line(exc)})")
+        return _fail(f"--checkpoint {args.checkpoint}: cannot read it ({one_line(exc)})")
     if not isinstance(state, dict) or "learner" not in state:
         return _fail(f"--checkpoint {args.checkpoint}: not a swarm-train checkpoint (no 'learner' entry)")
     del state
@@ -191,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             evaluation = json.loads(Path(args.evaluation).read_text())
         except (OSError, ValueError) as exc:
-            return _fail(f"--evaluation {args.evaluation}: {_one_line(exc)}")
+            return _fail(f"--evaluation {args.evaluation}: {one_line(exc)}")
     try:
         out = export_policy(args.checkpoint, args.out, evaluation)
     except ExportError as exc:

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -14,7 +13,7 @@ from policies.curriculum import CurriculumConfig
 from policies.methods import LEARNED, MLP_METHODS, SINGLE_WORLD, inert_keys_in
 from policies.mlp_learners import MLPConfig
 from sim.contract import PROFILES
-from sim.config_schema import Choice, ConfigError, Flag, Items, Number, Spec, Text
+from sim.config_schema import Choice, ConfigError, Flag, Items, Number, Spec, Text, read_toml
 from sim.worlds import world_path
 
 
@@ -152,12 +151,7 @@ def check_method_keys(algorithm: str, doc: dict, source: str) -> None:
 
 def load_train_config(path: str | Path) -> TrainConfig:
     path = Path(path)
-    if not path.exists():
-        raise ConfigError(f"{path}: training config not found")
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    doc = read_toml(path, "training config not found")
     cfg = build_train_config(doc, str(path))
     check_method_keys(cfg.run.algorithm, doc, str(path))
     return cfg

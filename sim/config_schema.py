@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
+import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Mapping
 
 
@@ -98,21 +101,25 @@ class Choice(Spec):
 
 
 @dataclass(frozen=True)
-class Flag(Spec):
+class OfType(Spec):
+    """Any value of one Python type (a TOML boolean, a string)."""
+
+    kind: type
+    what: str
+
     def describe(self) -> str:
-        return "true or false"
+        return self.what
 
     def accepts(self, value: Any) -> bool:
-        return isinstance(value, bool)
+        return isinstance(value, self.kind)
 
 
-@dataclass(frozen=True)
-class Text(Spec):
-    def describe(self) -> str:
-        return "a string"
+def Flag() -> Spec:  # named as a spec class: it reads beside Number and Choice
+    return OfType(bool, "true or false")
 
-    def accepts(self, value: Any) -> bool:
-        return isinstance(value, str)
+
+def Text() -> Spec:
+    return OfType(str, "a string")
 
 
 @dataclass(frozen=True)
@@ -166,6 +173,29 @@ def check_table(schema: Mapping[str, Spec], table: Any, where: str, prefix: str 
         raise ConfigError(f"{where}: unknown key(s) {[prefix + k for k in unknown]}; known keys are "
                           f"{sorted(prefix + k for k in schema)}")
     return {k: schema[k].check(v, where, prefix + k) for k, v in table.items()}
+
+
+def read_toml(path: str | Path, missing: str = "no such file") -> dict[str, Any]:
+    """A TOML file as a dict, or ConfigError naming the file: `missing` when it does not exist, the parser's
+    complaint when it is not TOML."""
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: {missing}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+
+
+def one_line(exc: BaseException) -> str:
+    """An error's message folded onto one line (a command line's refusal is one line, never a traceback)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def refuse(prog: str, message: str) -> int:
+    """Print a command line's refusal as one line on stderr; returns its exit status, 2."""
+    print(f"{prog}: {message}", file=sys.stderr)
+    return 2
 
 
 def cli_type(spec: Spec, parse: Callable[[str], Any] = float) -> Callable[[str], Any]:

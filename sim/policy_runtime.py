@@ -78,13 +78,7 @@ class OnnxSwarmPolicy:
         out[:, 0] = self.leader_action(zl, zf, lmask)
         if F == 0 or not fm.any():
             return out
-        # follower i's teammates: every other follower slot, in slot order
-        others_idx = np.array([[j for j in range(F) if j != i] for i in range(F)], dtype=np.int64).reshape(F, F - 1)
-        z_others = zf[:, others_idx]  # (E, F, F-1, D)
-        others_mask = fm[:, others_idx]
-        if follower_view_mask is not None:
-            others_mask = others_mask & np.take_along_axis(follower_view_mask, np.broadcast_to(others_idx, (E, F, F - 1)), axis=2)
-        lv = np.ones((E, F), bool) if follower_leader_valid is None else follower_leader_valid
+        z_others, others_mask, lv = teammate_views(zf, fm, follower_view_mask, follower_leader_valid)
         rows = fm.reshape(-1)
         act = self.follower_action(zf.reshape(E * F, D)[rows], np.repeat(zl, F, axis=0)[rows],
                                    z_others.reshape(E * F, F - 1, D)[rows], others_mask.reshape(E * F, F - 1)[rows], lv.reshape(-1)[rows])
@@ -92,6 +86,22 @@ class OnnxSwarmPolicy:
         flat[rows] = act
         out[:, 1:] = flat.reshape(E, F, 2)
         return out
+
+
+def teammate_views(zf: np.ndarray, fm: np.ndarray, follower_view_mask: np.ndarray | None = None,
+                   follower_leader_valid: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What each follower of a batch sees of its team: for every follower slot i of zf (E, F, D) and mask fm (E, F),
+    its teammates (every other follower slot, in slot order) as z_others (E, F, F - 1, D) and others_mask
+    (E, F, F - 1), narrowed by follower_view_mask (E, F, F: whom follower i hears) when given, and whether it
+    hears the leader (E, F; all True without follower_leader_valid). The one rule every swarm policy's
+    act_batch uses (the ONNX runtime, the classic controllers)."""
+    E, F = fm.shape
+    others_idx = np.array([[j for j in range(F) if j != i] for i in range(F)], dtype=np.int64).reshape(F, F - 1)
+    others_mask = fm[:, others_idx]
+    if follower_view_mask is not None:
+        others_mask = others_mask & np.take_along_axis(follower_view_mask, np.broadcast_to(others_idx, (E, F, F - 1)), axis=2)
+    lv = np.ones((E, F), bool) if follower_leader_valid is None else np.asarray(follower_leader_valid, bool)
+    return zf[:, others_idx], others_mask, lv
 
 
 def _differences(stated: dict, stamped: dict, prefix: str = "") -> list[str]:

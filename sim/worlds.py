@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sim.config_schema import Choice, ConfigError, Number, Spec, Span, Text, check_table, fail
+from sim.config_schema import Choice, ConfigError, Number, Spec, Span, Text, check_table, fail, read_toml
 from sim.contract import AIRSPACE_X, AIRSPACE_Y, PROFILES
 
 
@@ -156,11 +155,7 @@ def load_world(world: str | Path | WorldConfig = "world5", **overrides: Any) -> 
     if isinstance(world, WorldConfig):
         return world.replace(**overrides) if overrides else world
     path = world_path(world)
-    try:
-        with open(path, "rb") as fh:
-            doc = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    doc = read_toml(path, "world file not found")
     table = doc.get("world")
     if not isinstance(table, dict) or set(doc) - {"world"}:
         raise ConfigError(f"{path}: expected exactly one [world] table, found tables {sorted(doc)}")

@@ -6,11 +6,10 @@ against the same schema."""
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from pathlib import Path
 from typing import Any
 
-from sim.config_schema import Choice, ConfigError, Flag, Number, Spec, Text, check_table, fail
+from sim.config_schema import Choice, ConfigError, Flag, Number, Spec, Text, check_table, fail, read_toml
 from swarm_bridge.safety import SafetyParams
 from swarm_bridge.setpoints import SETPOINT_KINDS
 
@@ -50,12 +49,7 @@ def check_agent(cfg: Any, where: str = "agent config") -> None:
 def load_agent_config(path: str | Path) -> dict[str, Any]:
     """The [agent] table of a TOML file as AgentConfig keyword arguments, validated."""
     p = Path(path)
-    try:
-        doc = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: no such file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    doc = read_toml(p)
     unknown = sorted(set(doc) - {"agent", "safety"})
     if unknown:
         raise ConfigError(f"{p}: unknown table(s) {unknown}; known: ['agent', 'safety']")

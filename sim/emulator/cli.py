@@ -15,7 +15,7 @@ import sys
 
 from sim.emulator.emulator import Emulator, EmulatorConfig
 from sim.emulator.telemetry import Geodetic
-from sim.config_schema import EMULATOR_SCHEMA, ConfigError, cli_type
+from sim.config_schema import EMULATOR_SCHEMA, ConfigError, cli_type, one_line
 
 
 def _rate(text: str) -> tuple[str, float]:
@@ -103,10 +103,6 @@ async def _serve(emu: Emulator) -> None:
     await emu.run()
 
 
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split())
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.allow_unsigned and not args.signing_key:
@@ -115,15 +111,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         emu = Emulator(config_from_args(args))
     except (ConfigError, ValueError, OSError) as exc:
-        print(f"swarm-emulator: {_one_line(exc)}", file=sys.stderr)
+        print(f"swarm-emulator: {one_line(exc)}", file=sys.stderr)
         return 2
     try:
         asyncio.run(_serve(emu))
     except ValueError as exc:  # a truth log that cannot be written
-        print(f"swarm-emulator: {_one_line(exc)}", file=sys.stderr)
+        print(f"swarm-emulator: {one_line(exc)}", file=sys.stderr)
         return 2
     except OSError as exc:  # a port already taken
-        print(f"swarm-emulator: {_one_line(exc)}", file=sys.stderr)
+        print(f"swarm-emulator: {one_line(exc)}", file=sys.stderr)
         return 1
     print(json.dumps({"event": "stopped", "emulated_s": round(emu.emu_time, 3), "slipped_s": round(emu.slipped_s, 3),
                       "counters": emu.counters()}), file=sys.stderr, flush=True)
