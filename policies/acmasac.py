@@ -37,11 +37,12 @@ class SACConfig:
     reward_scale_follower: float = 0.002
     grad_clip: float = 10.0
     bf16: bool = False  # bf16 autocast for the forward passes (measured in benchmarks/learner_throughput.py)
-    # (decision, beyond the paper) > 0: each actor's loss is its SAC term divided by the batch's mean |Q| plus
-    # bc_coef times the squared distance of its mean action to the replayed one (TD3+BC, Fujimoto and Gu,
-    # NeurIPS 2021). With run.shield the replay holds the actions as the separation filter let them fly, so
-    # the actors learn the filter's corrections; a fine-tune also stays near the data while its fresh critic
-    # is still wrong. 0: the plain SAC loss (the paper).
+    # (decision, beyond the paper) > 0: each actor's loss adds bc_coef times the squared distance of its mean
+    # action to the replayed one, a behaviour-cloning anchor as in TD3+BC (Fujimoto and Gu, NeurIPS 2021) but in
+    # units of the scaled Q (no division by the batch's |Q|: a fresh critic's Q is near 0 and would blow the SAC
+    # term up). With run.shield and run.explore = false the replay holds the policy's own mean actions as the
+    # separation filter let them fly, so the actors learn the filter's corrections (docs/safety.md). 0: the
+    # plain SAC loss (the paper).
     bc_coef: float = 0.0
 
     def to_dict(self) -> dict:
@@ -148,11 +149,10 @@ class ACMASAC(nn.Module):
         loss_pi_l = (alpha[0] * lp_l - ql_min).mean()
         loss_pi_f = ((alpha[1] * lp_f - qf_min) * fmf).sum() / n_valid
         if c.bc_coef > 0:
-            # the Q scale is a constant of the step (detached): it sets the balance, not the direction
             bc_l = ((torch.tanh(dist_l[0].float()) - b["al"]) ** 2).sum(-1).mean()
             bc_f = (((torch.tanh(dist_f[0].float()) - b["af"]) ** 2).sum(-1) * fmf).sum() / n_valid
-            loss_pi_l = loss_pi_l / ql_min.detach().abs().mean().clamp(min=1e-3) + c.bc_coef * bc_l
-            loss_pi_f = loss_pi_f / (qf_min.detach().abs() * fmf).sum().div(n_valid).clamp(min=1e-3) + c.bc_coef * bc_f
+            loss_pi_l = loss_pi_l + c.bc_coef * bc_l
+            loss_pi_f = loss_pi_f + c.bc_coef * bc_f
         self.opt_actor.zero_grad(set_to_none=True)
         (loss_pi_l + loss_pi_f).backward()
         nn.utils.clip_grad_norm_(list(self.leader.parameters()) + list(self.follower.parameters()), c.grad_clip, foreach=True)

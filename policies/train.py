@@ -201,7 +201,7 @@ class Trainer:
                     act = self.np_rng.uniform(-1, 1, (r.num_envs, 1 + self.max_followers, 2)) * np.concatenate(
                         [np.ones((r.num_envs, 1, 1)), fm[..., None]], axis=1)
                 else:
-                    act = self.learner.act(zl, zf, fm)
+                    act = self.learner.act(zl, zf, fm, deterministic=not r.explore)
                 if r.shield:
                     act = self._shielded(act)
                 res = self.env.step(act)

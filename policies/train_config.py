@@ -49,6 +49,10 @@ class RunConfig:
     # (swarm_bridge.safety) before the world sees it, and the replay stores the action as flown ("shielded"
     # training: episodes are not cut short by collisions the filter would have prevented in flight)
     shield: bool = False
+    # (decision) false: the behaviour policy flies its mean action (no exploration noise), so that with run.shield
+    # and sac.bc_coef the replayed actions are the policy's intent as the filter corrected it, not a noisy sample
+    # (the mean of tanh-squashed noise is shrunk towards 0: cloning it makes a timid policy)
+    explore: bool = True
 
 
 @dataclass

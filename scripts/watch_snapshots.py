@@ -33,7 +33,8 @@ def score_newest(run: Path, world: str, episodes: int, seed: int) -> dict | None
     summary, _ = evaluate(load_policy(snap), world, episodes, seed, progress=False, record_slots=0)
     row = {"snapshot": snap.name, "updates": int(snap.stem.split("_u")[1]), "world": world, "seed": seed,
            "episodes": episodes, "sr": summary["sr"], "fkr": round(summary["fkr"], 4),
-           "causes": summary["collisions_by_cause"], "time": time.strftime("%H:%M:%S")}
+           "causes": summary["collisions_by_cause"],
+           "min_sep_median": round(summary["min_separation"]["median"], 2), "time": time.strftime("%H:%M:%S")}
     with open(run / SNAPSHOT_SCORES, "a") as fh:
         fh.write(json.dumps(row) + "\n")
     return row
