@@ -173,6 +173,17 @@ class Trainer:
         flown = filter_swarm(env.leader, env.followers, env.follower_mask, phys, env.obstacles, env.obstacle_mask).action
         return unscale_action(flown, env.roles).astype(act.dtype)
 
+    def _behaviour(self, zl: np.ndarray, zf: np.ndarray, fm: np.ndarray) -> np.ndarray:
+        """The normalised actions the run flies and stores: uniform random during stage 1's warm-up, else the
+        policy's sample (its mean with run.explore = false), through the separation filter with run.shield."""
+        r = self.cfg.run
+        if self.curriculum.stage == 1 and self.transitions < r.warmup_transitions:
+            act = self.np_rng.uniform(-1, 1, (r.num_envs, 1 + self.max_followers, 2)) * np.concatenate(
+                [np.ones((r.num_envs, 1, 1)), fm[..., None]], axis=1)
+        else:
+            act = self.learner.act(zl, zf, fm, deterministic=not r.explore)
+        return self._shielded(act) if r.shield else act
+
     def request_stop(self, *_: object) -> None:
         """SIGTERM/SIGINT handler: finish the current update, checkpoint, exit cleanly."""
         self._stop = True
@@ -197,13 +208,7 @@ class Trainer:
                     print(f"[train] budget reached ({self.wall_s / 60:.1f} min, {self.updates} updates); checkpointing", flush=True)
                     break
                 zl, zf, fm = self.obs
-                if cur.stage == 1 and self.transitions < r.warmup_transitions:
-                    act = self.np_rng.uniform(-1, 1, (r.num_envs, 1 + self.max_followers, 2)) * np.concatenate(
-                        [np.ones((r.num_envs, 1, 1)), fm[..., None]], axis=1)
-                else:
-                    act = self.learner.act(zl, zf, fm, deterministic=not r.explore)
-                if r.shield:
-                    act = self._shielded(act)
+                act = self._behaviour(zl, zf, fm)
                 res = self.env.step(act)
                 info = res.info
                 self.replay.add(cur.stage, {"zl": zl, "zf": zf, "fm": fm, "al": act[:, 0], "af": act[:, 1:],

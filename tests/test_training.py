@@ -335,3 +335,21 @@ def test_the_recipe_is_the_dataclass_defaults():
     restated = {t: [k for k, v in doc[t].items() if getattr(cfg_default, k) == v]
                 for t, cfg_default in (("run", RunConfig()), ("curriculum", CurriculumConfig()))}
     assert restated == {"run": [], "curriculum": []}
+
+
+def test_explore_false_flies_the_mean_action(tmp_path):
+    """run.explore = false: past the warm-up the run flies the policy's deterministic (mean) action, the same on every
+    call; with the default (true) two calls on the same observations differ (sampled)."""
+    from policies.train import Trainer
+
+    cfg = load_train_config(CONFIG)
+    cfg.run.num_envs, cfg.run.warmup_transitions = 4, 0
+    for explore in (False, True):
+        cfg.run.explore = explore
+        trainer = Trainer(cfg, tmp_path / f"run_{explore}")
+        zl, zf, fm = trainer.obs
+        a1, a2 = trainer._behaviour(zl, zf, fm), trainer._behaviour(zl, zf, fm)
+        if explore:
+            assert not np.allclose(a1, a2)
+        else:
+            assert np.array_equal(a1, a2) and np.array_equal(a1, trainer.learner.act(zl, zf, fm, deterministic=True))
