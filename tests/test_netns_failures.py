@@ -40,8 +40,10 @@ def fly(tmp_path, fault: str, steps: int) -> tuple[dict, dict]:
     left = wait_clean(doc["net"]["run_id"], seen)
     assert not any(left.values()), left
     rec = doc["records"][0]
-    assert rec["length"] == steps, rec.get("outcome")  # the flight went on to its cap through the fault
+    # the flight went on through the fault, to its cap or to the leader's goal (collisions are off in this world)
+    assert rec["length"] == steps or rec["success"], rec["outcome_name"]
     assert len(rec["net"]["faults"]) == 1, rec["net"]
+    assert rec["net"]["faults"][0]["restored_step"] < rec["length"], rec["net"]  # over before the episode was
     return rec, doc
 
 
@@ -61,7 +63,7 @@ def test_a_follower_host_cut_off_holds_itself_and_the_others_fly_on(tmp_path):
     # the leader and the other follower masked it as stale and flew the whole mission
     for sysid in (1, 2):
         assert state(rec, sysid) == ("holding", "mission ended"), rec["agent_states"]
-        assert rec["agent_states"][str(sysid)]["policy_ticks"] >= 250
+        assert rec["agent_states"][str(sysid)]["policy_ticks"] >= 0.9 * rec["length"]
         assert rec["agent_states"][str(sysid)]["masked"]["teammates"] >= 50, rec["agent_states"]
     assert rec["agent_states"]["3"]["policy_ticks"] < 120  # it stopped flying the policy soon after the cut
     # its link back, the ground station hears the cut host again (the agent did not crash meanwhile)
@@ -80,7 +82,7 @@ def test_a_router_restart_holds_the_followers_and_the_leader_flies_on(tmp_path):
     # the leader needs no teammate to fly to the goal: it flew on and held when the mission ended, which it heard
     # through the new router
     assert state(rec, 1) == ("holding", "mission ended"), rec["agent_states"]
-    assert rec["agent_states"]["1"]["policy_ticks"] >= 400
+    assert rec["agent_states"]["1"]["policy_ticks"] >= 0.9 * rec["length"]
     # every client session came back to the new router on its own
     assert fault["heard_after_restore"] == {"1": True, "2": True, "3": True}, fault
 
@@ -93,7 +95,7 @@ def test_the_ground_station_gone_for_5_s_changes_nothing_in_the_air(tmp_path):
     # the mission is state the agents keep: without the ground station every agent flew on, no failsafe fired
     for sysid in (1, 2, 3):
         assert state(rec, sysid) == ("holding", "mission ended"), rec["agent_states"]
-        assert rec["agent_states"][str(sysid)]["policy_ticks"] >= 380
+        assert rec["agent_states"][str(sysid)]["policy_ticks"] >= 0.9 * rec["length"]
     for sysid in (2, 3):
         assert rec["agent_states"][str(sysid)]["masked"]["leader"] < 20  # the vehicles kept hearing each other
     # back on the air, the ground station heard every agent again, and its "end" reached them all
