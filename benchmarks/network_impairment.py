@@ -82,8 +82,17 @@ def sitl_condition(a, loss: float, delay: float, out: Path, done_before: int, to
             print(line.rstrip(), flush=True)
     rc = proc.wait()
     Path(cfg).unlink(missing_ok=True)
+    return read_condition(a, loss, delay, out, rc, time.monotonic() - tc)
+
+
+def read_condition(a, loss: float, delay: float, out: Path, rc: int | None, wall_s: float | None) -> dict:
+    """One condition's entry, from the summary.json its swarm-sitl run wrote."""
     doc = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
     records = doc.get("records", [])
+    outcomes: dict[str, int] = {}
+    for r in records:
+        name = r.get("outcome_name") or ("error" if r.get("error") else "unknown")
+        outcomes[name] = outcomes.get(name, 0) + 1
     sep = [r["min_separation"] for r in records if isinstance(r.get("min_separation"), (int, float))]
     relay = {"seen": 0, "dropped": 0}
     for r in records:
@@ -94,7 +103,8 @@ def sitl_condition(a, loss: float, delay: float, out: Path, done_before: int, to
             "min_separation": {"min": min(sep) if sep else None, "mean": float(np.mean(sep)) if sep else None},
             "failsafes": failsafes(records), "relay_datagrams": relay,
             "relay_drop_rate": relay["dropped"] / relay["seen"] if relay["seen"] else None,
-            "errors": doc.get("errors", []), "exit_code": rc, "wall_s": round(time.monotonic() - tc, 1),
+            "outcomes": outcomes, "collisions_by_cause": doc.get("collisions_by_cause"),
+            "errors": doc.get("errors", []), "exit_code": rc, "wall_s": None if wall_s is None else round(wall_s, 1),
             "seed": a.seed, "speed": a.speed, "out": str(out)}
 
 
@@ -107,9 +117,11 @@ def plot(doc: dict, path: Path) -> None:
     conds = doc["conditions"]
     for key, ax in (("sr", axes[0]), ("fkr", axes[1])):
         for delay in sorted({c["delay_ms"] for c in conds}):
-            pts = sorted((c["loss"], c[key]) for c in conds if c["delay_ms"] == delay and c[key] is not None)
-            if pts:
-                ax.plot(*zip(*pts), "o-", label=f"SITL across hosts, {delay:g} ms one way")
+            pts = sorted((c["loss"] + 0.004 * delay / 50.0, c[key], *(c.get(f"{key}_ci") or (c[key], c[key])))
+                         for c in conds if c["delay_ms"] == delay and c[key] is not None)
+            if pts:  # SITL with its 95 % interval, nudged sideways per delay so the bars do not overlap
+                x, y, lo, hi = (np.array(v) for v in zip(*pts))
+                ax.errorbar(x, y, yerr=[y - lo, hi - y], fmt="o-", capsize=3, label=f"SITL across hosts, {delay:g} ms one way")
         for mode, style in (("mask", "s--"), ("hold", "^--")):
             for e2e in (False, True):
                 pts = sorted((s["link_loss"], s[f"{'e2e_' if e2e else ''}{mode}"][key]) for s in doc["sim"])
@@ -141,6 +153,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--png", default=None, help="default: POLICY/network_impairment.png")
     p.add_argument("--fresh", action="store_true", help="fly every condition again")
     p.add_argument("--sim-only", action="store_true", help="only (re)compute the simulator's side and the PNG")
+    p.add_argument("--reread", action="store_true",
+                   help="rebuild the measured conditions' entries from their runs' summary.json under --out, fly nothing")
     a = p.parse_args(argv)
     jpath = Path(a.json or Path(a.policy) / "network_impairment.json")
     ppath = Path(a.png or Path(a.policy) / "network_impairment.png")
@@ -150,6 +164,10 @@ def main(argv: list[str] | None = None) -> int:
                             "clients over one impaired UDP link each; a vehicle-to-vehicle sample crosses two links",
                 "safety": "on"})
     conds: list[dict] = doc.get("conditions", [])
+    if a.reread:
+        for c in conds:
+            c.update({k: v for k, v in read_condition(a, c["loss"], c["delay_ms"], Path(c["out"]), c.get("exit_code"),
+                                                      c.get("wall_s")).items() if k not in ("seed", "speed")})
 
     def have(loss: float, delay: float) -> bool:
         return any(c["loss"] == loss and c["delay_ms"] == delay and c["episodes"] == a.episodes and
@@ -162,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{len(grid) - len(todo)} of {len(grid)} conditions already measured; "
           + ("the simulator's side only" if a.sim_only else f"flying {len(todo)} ({len(todo) * a.episodes} episodes)"),
           flush=True)
-    if a.sim_only:
+    if a.sim_only or a.reread:
         todo = []
     t0 = time.monotonic()
     for k, (loss, delay) in enumerate(todo):
@@ -175,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"loss {loss:.2f} delay {delay:g} ms: SR {res['sr']} FKR {res['fkr']} min sep "
               f"{res['min_separation']['min']} failsafes {res['failsafes']} relay drop rate {res['relay_drop_rate']}",
               flush=True)
-    if not doc.get("sim") or a.fresh or a.sim_only:
+    if not doc.get("sim") or a.fresh or a.sim_only:  # the simulator's side does not depend on the SITL one
         sim = []
         for loss in a.losses:
             e2e = 1 - (1 - loss) ** 2
