@@ -36,7 +36,9 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a checkout without install
 
 from policies.acmasac import ACMASAC, SACConfig  # noqa: E402
-from policies.features import follower_feature_dim, follower_features, leader_feature_dim, leader_features  # noqa: E402
+from policies.features import (  # noqa: E402
+    RELATIVE_DIM, follower_feature_dim, follower_features, leader_feature_dim, leader_features, relative_features,
+)
 from policies.networks import squashed_sample  # noqa: E402
 from policies.replay import StageReplay  # noqa: E402
 
@@ -253,6 +255,271 @@ def _max_difference(ours: ACMASAC, plain: PlainEagerSAC, b: dict) -> float:
     for m in mods:
         m.train()
     return max(float((x - y).abs().max()) for a, p in pairs for x, y in zip(a, p))
+
+
+# ---------------------------------------------------------------------------------------------
+# The lean eager baseline
+# ---------------------------------------------------------------------------------------------
+# The same update as ACMASAC.update, pair geometry included, written the way a competent engineer
+# would write it without optimisation tricks: eager fp32, nn.Linear layers, each twin its own
+# module, keys and values projected once per entity (plus each pair's geometry), every follower at
+# once (no Python loops), the critic frozen in the actor step (no critic weight gradients), one
+# critic call per actor loss and per twin, computing only the branch that loss reads. Default
+# optimiser settings, a plain loop for the target update.
+class LeanAttention(nn.Module):
+    """Multi-head attention whose keys and values are the entity's projection plus its pair's geometry."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.q = nn.Linear(EMBED, EMBED)
+        self.kv = nn.Linear(EMBED, 2 * EMBED)
+        self.rel = nn.Linear(RELATIVE_DIM, 2 * EMBED)
+        self.o = nn.Linear(EMBED, EMBED)
+
+    def forward(self, query, ents, valid, rel):
+        """query (B, Nq, E), ents (B, Nk, E), valid (B, Nq, Nk) bool, rel (B, Nq, Nk, R) -> (B, Nq, E)."""
+        b, nq, nk = rel.shape[:3]
+        d = EMBED // HEADS
+        k, v = (self.kv(ents).unsqueeze(1) + self.rel(rel)).chunk(2, dim=-1)  # (B, Nq, Nk, E) each
+        q = self.q(query).view(b, nq, HEADS, d)
+        scores = torch.einsum("bqhd,bqkhd->bhqk", q, k.reshape(b, nq, nk, HEADS, d)) / math.sqrt(d)
+        w = torch.softmax(scores.masked_fill(~valid.unsqueeze(1), -1e9), dim=-1)
+        w = nn.functional.dropout(w, DROPOUT, self.training)
+        ctx = torch.einsum("bhqk,bqkhd->bqhd", w, v.reshape(b, nq, nk, HEADS, d)).reshape(b, nq, EMBED)
+        return query + self.o(ctx)
+
+
+def _self_token(n_f: int) -> torch.Tensor:
+    """(F, 1 + F): follower i's own entity (column 1 + i) is always a valid key."""
+    return torch.cat([torch.zeros(n_f, 1, dtype=torch.bool), torch.eye(n_f, dtype=torch.bool)], dim=1)
+
+
+class LeanLeaderActor(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.enc_leader = mlp(leader_feature_dim(PROFILE), 256, EMBED)
+        self.enc_follower = mlp(follower_feature_dim(PROFILE), 256, EMBED)
+        self.attn = LeanAttention()
+        self.head = mlp(EMBED, 128, 4)
+
+    def forward(self, zl, zf, fm):
+        e_l = self.enc_leader(leader_features(zl)).unsqueeze(1)
+        ents = torch.cat([e_l, self.enc_follower(follower_features(zf))], dim=1)
+        valid = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1)
+        rel = relative_features(zl.unsqueeze(1), torch.cat([zl.unsqueeze(1), zf], dim=1))
+        out = self.head(self.attn(e_l, ents, valid, rel)[:, 0])
+        return out[:, :2], out[:, 2:].clamp(-20, 2)
+
+
+class LeanFollowerActor(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.enc_self = mlp(follower_feature_dim(PROFILE), 256, EMBED)
+        self.enc_leader = mlp(leader_feature_dim(PROFILE), 256, EMBED)
+        self.enc_other = mlp(follower_feature_dim(PROFILE), 256, EMBED)
+        self.attn = LeanAttention()
+        self.head = mlp(EMBED, 128, 4)
+
+    def forward(self, zl, zf, fm):
+        f = follower_features(zf)
+        ents = torch.cat([self.enc_leader(leader_features(zl)).unsqueeze(1), self.enc_other(f)], dim=1)
+        valid = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1) | _self_token(zf.shape[1])
+        rel = relative_features(zf, torch.cat([zl.unsqueeze(1), zf], dim=1))
+        out = self.head(self.attn(self.enc_self(f), ents, valid, rel))
+        return out[..., :2], out[..., 2:].clamp(-20, 2)
+
+
+class LeanQ(nn.Module):
+    """One Q network: Q_L from the leader branch, every Q_Fj from the follower branch."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.enc_leader = mlp(leader_feature_dim(PROFILE) + 2, 256, EMBED)
+        self.enc_follower = mlp(follower_feature_dim(PROFILE) + 2, 256, EMBED)
+        self.attn_leader = LeanAttention()
+        self.attn_follower = LeanAttention()
+        self.head_leader = mlp(EMBED + 2, 128, 1)
+        self.head_follower = mlp(EMBED + 2, 128, 1)
+
+    def _embed(self, zl, zf, al, af):
+        e_l = self.enc_leader(torch.cat([leader_features(zl), al], -1)).unsqueeze(1)
+        return e_l, torch.cat([e_l, self.enc_follower(torch.cat([follower_features(zf), af], -1))], dim=1)
+
+    def q_leader(self, zl, zf, fm, al, af):
+        e_l, ents = self._embed(zl, zf, al, af)
+        valid = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1)
+        rel = relative_features(zl.unsqueeze(1), torch.cat([zl.unsqueeze(1), zf], dim=1))
+        return self.head_leader(torch.cat([self.attn_leader(e_l, ents, valid, rel)[:, 0], al], -1))[:, 0]
+
+    def q_follower(self, zl, zf, fm, al, af):
+        _, ents = self._embed(zl, zf, al, af)
+        valid = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1) | _self_token(zf.shape[1])
+        rel = relative_features(zf, torch.cat([zl.unsqueeze(1), zf], dim=1))
+        return self.head_follower(torch.cat([self.attn_follower(ents[:, 1:], ents, valid, rel), af], -1))[..., 0]
+
+    def forward(self, zl, zf, fm, al, af):
+        """Both branches on one embedding: Q_L (B,), Q_F (B, F)."""
+        e_l, ents = self._embed(zl, zf, al, af)
+        ok = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1)
+        everyone = torch.cat([zl.unsqueeze(1), zf], dim=1)
+        ctx_l = self.attn_leader(e_l, ents, ok, relative_features(zl.unsqueeze(1), everyone))[:, 0]
+        ctx_f = self.attn_follower(ents[:, 1:], ents, ok | _self_token(zf.shape[1]), relative_features(zf, everyone))
+        return self.head_leader(torch.cat([ctx_l, al], -1))[:, 0], self.head_follower(torch.cat([ctx_f, af], -1))[..., 0]
+
+
+class LeanEagerSAC:
+    """ACMASAC.update (bc_coef 0), plainly and without waste; see the comment above LeanAttention."""
+
+    def __init__(self, cfg: SACConfig) -> None:
+        self.cfg = cfg
+        self.leader, self.follower = LeanLeaderActor(), LeanFollowerActor()
+        self.q1, self.q2 = LeanQ(), LeanQ()
+        self.t1, self.t2 = copy.deepcopy(self.q1).requires_grad_(False), copy.deepcopy(self.q2).requires_grad_(False)
+        self.log_alpha = torch.full((2,), math.log(cfg.init_alpha), requires_grad=True)
+        self.actor_params = list(self.leader.parameters()) + list(self.follower.parameters())
+        self.critic_params = list(self.q1.parameters()) + list(self.q2.parameters())
+        self.opt_actor = torch.optim.Adam(self.actor_params, lr=cfg.lr_actor)
+        self.opt_critic = torch.optim.Adam(self.critic_params, lr=cfg.lr_critic)
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha)
+
+    def modules(self) -> list[nn.Module]:
+        return [self.leader, self.follower, self.q1, self.q2, self.t1, self.t2]
+
+    def update(self, b):
+        c = self.cfg
+        fm, fmf = b["fm"], b["fm"].float()
+        n_valid = fmf.sum().clamp(min=1.0)
+        alpha = self.log_alpha.detach().exp()
+        with torch.no_grad():
+            a_l2, lp_l2 = squashed_sample(*self.leader(b["nzl"], b["nzf"], b["nfm"]))
+            a_f2, lp_f2 = squashed_sample(*self.follower(b["nzl"], b["nzf"], b["nfm"]))
+            a_f2 = a_f2 * b["nfm"].unsqueeze(-1)
+            t1_l, t1_f = self.t1(b["nzl"], b["nzf"], b["nfm"], a_l2, a_f2)
+            t2_l, t2_f = self.t2(b["nzl"], b["nzf"], b["nfm"], a_l2, a_f2)
+            not_done = 1.0 - b["term"]
+            y_l = b["rl"] * c.reward_scale_leader + c.gamma * not_done * (torch.min(t1_l, t2_l) - alpha[0] * lp_l2)
+            y_f = b["rf"] * c.reward_scale_follower + c.gamma * not_done.unsqueeze(-1) * (torch.min(t1_f, t2_f) - alpha[1] * lp_f2)
+        q1_l, q1_f = self.q1(b["zl"], b["zf"], fm, b["al"], b["af"])
+        q2_l, q2_f = self.q2(b["zl"], b["zf"], fm, b["al"], b["af"])
+        loss_q_l = ((q1_l - y_l) ** 2).mean() + ((q2_l - y_l) ** 2).mean()
+        loss_q_f = ((((q1_f - y_f) ** 2) * fmf).sum() + (((q2_f - y_f) ** 2) * fmf).sum()) / n_valid
+        self.opt_critic.zero_grad()
+        (loss_q_l + loss_q_f).backward()
+        nn.utils.clip_grad_norm_(self.critic_params, c.grad_clip)
+        self.opt_critic.step()
+
+        for p in self.critic_params:
+            p.requires_grad_(False)
+        a_l, lp_l = squashed_sample(*self.leader(b["zl"], b["zf"], fm))
+        a_f, lp_f = squashed_sample(*self.follower(b["zl"], b["zf"], fm))
+        a_f = a_f * fm.unsqueeze(-1)
+        q_l = torch.min(self.q1.q_leader(b["zl"], b["zf"], fm, a_l, b["af"]), self.q2.q_leader(b["zl"], b["zf"], fm, a_l, b["af"]))
+        q_f = torch.min(self.q1.q_follower(b["zl"], b["zf"], fm, b["al"], a_f), self.q2.q_follower(b["zl"], b["zf"], fm, b["al"], a_f))
+        for p in self.critic_params:
+            p.requires_grad_(True)
+        loss_pi_l = (alpha[0] * lp_l - q_l).mean()
+        loss_pi_f = ((alpha[1] * lp_f - q_f) * fmf).sum() / n_valid
+        self.opt_actor.zero_grad()
+        (loss_pi_l + loss_pi_f).backward()
+        nn.utils.clip_grad_norm_(self.actor_params, c.grad_clip)
+        self.opt_actor.step()
+
+        ent_l = (lp_l.detach() + c.target_entropy).mean()
+        ent_f = ((lp_f.detach() + c.target_entropy) * fmf).sum() / n_valid
+        loss_alpha = -(self.log_alpha[0] * ent_l + self.log_alpha[1] * ent_f)
+        self.opt_alpha.zero_grad()
+        loss_alpha.backward()
+        self.opt_alpha.step()
+
+        with torch.no_grad():
+            for net, tgt in ((self.q1, self.t1), (self.q2, self.t2)):
+                for p, tp in zip(net.parameters(), tgt.parameters()):
+                    tp.lerp_(p, c.tau)
+        return {"loss_q_leader": loss_q_l.item(), "loss_q_follower": loss_q_f.item(), "loss_pi_leader": loss_pi_l.item(),
+                "loss_pi_follower": loss_pi_f.item()}
+
+    # -- our weights, for the equivalence check ------------------------------------------------
+    def load_from(self, ours: ACMASAC) -> None:
+        """Every tensor of ours, in this implementation's layout (twin t of each TwinLinear -> q1 / q2)."""
+        with torch.no_grad():
+            self.leader.load_state_dict(ours.leader.state_dict())
+            self.follower.load_state_dict(ours.follower.state_dict())
+            for mine, theirs in ((self.q1, ours.critic), (self.q2, ours.critic), (self.t1, ours.critic_target),
+                                 (self.t2, ours.critic_target)):
+                t = 0 if mine in (self.q1, self.t1) else 1
+                for (name, p), src in zip(self._named(mine), self._twin_params(theirs)):
+                    p.copy_(src[t].T if p.dim() == 2 else src[t, 0])
+            self.log_alpha.copy_(ours.log_alpha.detach())
+
+    @staticmethod
+    def _named(q: LeanQ):
+        """LeanQ's parameters in the order _twin_params gives ours."""
+        out = []
+        for name in ("enc_leader", "enc_follower", "head_leader", "head_follower"):
+            seq = getattr(q, name)
+            for lin in (seq[0], seq[2]):
+                out += [(f"{name}.w", lin.weight), (f"{name}.b", lin.bias)]
+        for name in ("attn_leader", "attn_follower"):
+            a = getattr(q, name)
+            for lin in (a.q, a.kv, a.rel, a.o):
+                out += [(f"{name}.w", lin.weight), (f"{name}.b", lin.bias)]
+        return out
+
+    @staticmethod
+    def _twin_params(critic) -> list[torch.Tensor]:
+        out = []
+        for name in ("enc_leader", "enc_follower", "head_leader", "head_follower"):
+            for layer in getattr(critic, name).layers:
+                out += [layer.weight, layer.bias]
+        for name in ("attn_leader", "attn_follower"):
+            a = getattr(critic, name)
+            for layer in (a.q, a.kv, a.rel, a.o):
+                out += [layer.weight, layer.bias]
+        return out
+
+    def grads_in_our_layout(self) -> dict[str, torch.Tensor]:
+        """The gradients the last update left, named as ours names its parameters."""
+        out = {f"leader.{n}": p.grad for n, p in self.leader.named_parameters()}
+        out.update({f"follower.{n}": p.grad for n, p in self.follower.named_parameters()})
+        return out
+
+
+def check_lean_equivalence(ours: ACMASAC, b: dict, seed: int = 0) -> dict[str, float]:
+    """One update of ours and of a LeanEagerSAC holding the same weights, both with fresh optimisers,
+    on the same batch with the same noise (dropout off, the Gaussian draws made in the same order
+    from the same seed): the largest relative difference of every loss and of every parameter's
+    gradient (critic step, actor step, temperature). `ours` is not changed (a copy is updated)."""
+    ours = copy.deepcopy(ours)
+    ours._make_optimizers()
+    lean = LeanEagerSAC(ours.cfg)
+    lean.load_from(ours)
+    ours.eval()
+    for m in lean.modules():
+        m.eval()
+    try:
+        torch.manual_seed(seed)
+        m_ours = ours.update(b)
+        torch.manual_seed(seed)
+        m_lean = lean.update(b)
+    finally:
+        for m in lean.modules():
+            m.train()
+
+    def rel(x: torch.Tensor, y: torch.Tensor) -> float:
+        return float((x - y).abs().max() / y.abs().max().clamp(min=1e-12))
+
+    out = {f"loss {k}": abs(m_ours[k] - m_lean[k]) / max(abs(m_lean[k]), 1e-12) for k in m_lean}
+    g_ours = {n: p.grad for n, p in ours.named_parameters()}
+    worst_actor = max(rel(g_ours[n], g) for n, g in lean.grads_in_our_layout().items())
+    worst_critic = 0.0
+    for t, q in enumerate((lean.q1, lean.q2)):
+        for (_, p), src in zip(lean._named(q), lean._twin_params(ours.critic)):
+            mine = src.grad[t].T if p.dim() == 2 else src.grad[t, 0]
+            worst_critic = max(worst_critic, rel(mine, p.grad))
+    out["grad actors (max over tensors)"] = worst_actor
+    out["grad critics (max over tensors)"] = worst_critic
+    out["grad log_alpha"] = rel(ours.log_alpha.grad, lean.log_alpha.grad)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
