@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from policies import fused
 from policies.networks import AttentionBlock, FollowerActor, LeaderActor, TwinAttention, TwinCritic, squashed_sample
 
 
@@ -108,18 +109,20 @@ class ACMASAC(nn.Module):
         n_valid = fmf.sum().clamp(min=1.0)
         alpha = self.log_alpha.detach().exp()
         autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=c.bf16)
+        scene, next_scene = fused.Scene.of(b["zl"], b["zf"], fm), fused.Scene.of(b["nzl"], b["nzf"], b["nfm"])
 
         # Critic: soft Bellman targets from the target twins at the next state, next actions from pi.
         with torch.no_grad(), autocast:
-            a_l2, lp_l2 = squashed_sample(*self.leader(b["nzl"], b["nzf"], b["nfm"]))
-            a_f2, lp_f2 = squashed_sample(*self.follower(b["nzl"], b["nzf"], b["nfm"]))
-            tq_l, tq_f = self.critic_target(b["nzl"], b["nzf"], b["nfm"], a_l2, a_f2 * b["nfm"].unsqueeze(-1))
+            dist_l2, dist_f2 = fused.actors(self.leader, self.follower, next_scene)
+            a_l2, lp_l2 = squashed_sample(*dist_l2)
+            a_f2, lp_f2 = squashed_sample(*dist_f2)
+            tq_l, tq_f = fused.critic_values(self.critic_target, next_scene, a_l2, a_f2 * b["nfm"].unsqueeze(-1))
             not_done = 1.0 - b["term"]
             y_l = b["rl"] * c.reward_scale_leader + c.gamma * not_done * (tq_l.min(0).values.float() - alpha[0] * lp_l2.float())
             y_f = b["rf"] * c.reward_scale_follower + c.gamma * not_done.unsqueeze(-1) * (
                 tq_f.min(0).values.float() - alpha[1] * lp_f2.float())
         with autocast:
-            q_l, q_f = self.critic(b["zl"], b["zf"], fm, b["al"], b["af"])
+            q_l, q_f = fused.critic_values(self.critic, scene, b["al"], b["af"])
         q_l, q_f = q_l.float(), q_f.float()
         loss_q_l = ((q_l - y_l) ** 2).mean(1).sum()
         loss_q_f = (((q_f - y_f) ** 2) * fmf).sum((1, 2)).sum() / n_valid
@@ -138,11 +141,11 @@ class ACMASAC(nn.Module):
         # The critic's weights get no gradients here (requires_grad off), only the actions do.
         self.critic.requires_grad_(False)
         with autocast:
-            dist_l, dist_f = self.leader(b["zl"], b["zf"], fm), self.follower(b["zl"], b["zf"], fm)
+            dist_l, dist_f = fused.actors(self.leader, self.follower, scene)
             a_l, lp_l = squashed_sample(*dist_l)
             a_f, lp_f = squashed_sample(*dist_f)
             a_f = a_f * fm.unsqueeze(-1)
-            ql_new, qf_new = self.critic.policy_values(b["zl"], b["zf"], fm, a_l, a_f, b["al"], b["af"])
+            ql_new, qf_new = fused.policy_values(self.critic, scene, a_l, a_f, b["al"], b["af"])
         self.critic.requires_grad_(True)
         lp_l, lp_f = lp_l.float(), lp_f.float()
         ql_min, qf_min = ql_new.float().min(0).values, qf_new.float().min(0).values
