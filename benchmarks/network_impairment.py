@@ -152,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", default=None, help="default: POLICY/network_impairment.json")
     p.add_argument("--png", default=None, help="default: POLICY/network_impairment.png")
     p.add_argument("--fresh", action="store_true", help="fly every condition again")
+    p.add_argument("--redo", nargs="+", default=[], metavar="LOSS:DELAY",
+                   help="fly these conditions again (e.g. 0.2:50), keeping the others")
     p.add_argument("--sim-only", action="store_true", help="only (re)compute the simulator's side and the PNG")
     p.add_argument("--reread", action="store_true",
                    help="rebuild the measured conditions' entries from their runs' summary.json under --out, fly nothing")
@@ -176,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     # the conditions the bar reads first, then the loss axis at 50 ms, then the rest
     grid = [(l_, d) for d in a.delays for l_ in a.losses]
     grid.sort(key=lambda c: (c != (0.0, 0.0), c != (0.2, 50.0), c[1] != 50.0, c[1], c[0]))
-    todo = [c for c in grid if not have(*c)]
+    redo = {(float(x.split(":")[0]), float(x.split(":")[1])) for x in a.redo}
+    todo = [c for c in grid if not have(*c) or c in redo]
     print(f"{len(grid) - len(todo)} of {len(grid)} conditions already measured; "
           + ("the simulator's side only" if a.sim_only else f"flying {len(todo)} ({len(todo) * a.episodes} episodes)"),
           flush=True)
