@@ -34,6 +34,8 @@ from swarm_bridge.safety import SafetyParams
 
 ROOT = Path(__file__).resolve().parent.parent
 WORLD = "world5"
+FULL_LOSSES = (0.0, 0.1, 0.2, 0.3, 0.5)
+FULL_DELAYS = (0.0, 50.0, 200.0)
 
 
 def sim_side(policy_dir: str, episodes: int, seed: int, p: float, mode: str) -> dict:
@@ -144,8 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default="policies/pretrained/acmasac")
     p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--losses", type=float, nargs="+", default=[0.0, 0.1, 0.2, 0.3, 0.5])
-    p.add_argument("--delays", type=float, nargs="+", default=[0.0, 50.0, 200.0])
+    p.add_argument("--losses", type=float, nargs="+", default=list(FULL_LOSSES))
+    p.add_argument("--delays", type=float, nargs="+", default=list(FULL_DELAYS))
     p.add_argument("--speed", type=float, default=5.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/network_impairment")
@@ -210,7 +212,9 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
         doc["sim"] = sim
     doc["conditions"] = conds
-    doc["complete"] = all(have(*c) for c in grid)
+    full = [(l_, d) for d in FULL_DELAYS for l_ in FULL_LOSSES]  # the grid, whatever this run flew
+    doc["missing"] = [{"loss": l_, "delay_ms": d} for l_, d in full if not have(l_, d)]
+    doc["complete"] = not doc["missing"]
     jpath.write_text(json.dumps(doc, indent=2))
     try:
         plot(doc, ppath)
