@@ -108,54 +108,24 @@ class ACMASAC(nn.Module):
         fmf = fm.float()
         n_valid = fmf.sum().clamp(min=1.0)
         alpha = self.log_alpha.detach().exp()
-        autocast = torch.autocast("cpu", dtype=torch.bfloat16, enabled=c.bf16)
-        scene, next_scene = fused.Scene.of(b["zl"], b["zf"], fm), fused.Scene.of(b["nzl"], b["nzf"], b["nfm"])
+        scene, next_scene = fused.Scene.pair(b["zl"], b["zf"], fm, b["nzl"], b["nzf"], b["nfm"])
 
-        # Critic: soft Bellman targets from the target twins at the next state, next actions from pi.
-        with torch.no_grad(), autocast:
-            dist_l2, dist_f2 = fused.actors(self.leader, self.follower, next_scene)
-            a_l2, lp_l2 = squashed_sample(*dist_l2)
-            a_f2, lp_f2 = squashed_sample(*dist_f2)
-            tq_l, tq_f = fused.critic_values(self.critic_target, next_scene, a_l2, a_f2 * b["nfm"].unsqueeze(-1))
-            not_done = 1.0 - b["term"]
-            y_l = b["rl"] * c.reward_scale_leader + c.gamma * not_done * (tq_l.min(0).values.float() - alpha[0] * lp_l2.float())
-            y_f = b["rf"] * c.reward_scale_follower + c.gamma * not_done.unsqueeze(-1) * (
-                tq_f.min(0).values.float() - alpha[1] * lp_f2.float())
-        with autocast:
-            q_l, q_f = fused.critic_values(self.critic, scene, b["al"], b["af"])
-        q_l, q_f = q_l.float(), q_f.float()
-        loss_q_l = ((q_l - y_l) ** 2).mean(1).sum()
-        loss_q_f = (((q_f - y_f) ** 2) * fmf).sum((1, 2)).sum() / n_valid
-        loss_critic = loss_q_l + loss_q_f
+        y_l, y_f = self._targets(b, next_scene, alpha)
+        loss_q_l, loss_q_f, q_l_mean = self._critic_loss(b, scene, y_l, y_f, fmf, n_valid)
         self.opt_critic.zero_grad(set_to_none=True)
-        loss_critic.backward()
+        (loss_q_l + loss_q_f).backward()
         nn.utils.clip_grad_norm_(self.critic.parameters(), c.grad_clip, foreach=True)
         self.opt_critic.step()
 
         if not update_actor:
             self._soft_update_target()
-            out = torch.stack([loss_q_l, loss_q_f, alpha[0], alpha[1], q_l.mean()]).detach().tolist()
+            out = torch.stack([loss_q_l, loss_q_f, alpha[0], alpha[1], q_l_mean]).detach().tolist()
             return dict(zip(("loss_q_leader", "loss_q_follower", "alpha_leader", "alpha_follower", "q_leader"), out))
 
-        # Actors: each role maximises its own Q with the other role's replayed action held fixed.
-        # The critic's weights get no gradients here (requires_grad off), only the actions do.
+        # The critic's weights get no gradients in the actor step (requires_grad off), only the actions do.
         self.critic.requires_grad_(False)
-        with autocast:
-            dist_l, dist_f = fused.actors(self.leader, self.follower, scene)
-            a_l, lp_l = squashed_sample(*dist_l)
-            a_f, lp_f = squashed_sample(*dist_f)
-            a_f = a_f * fm.unsqueeze(-1)
-            ql_new, qf_new = fused.policy_values(self.critic, scene, a_l, a_f, b["al"], b["af"])
+        loss_pi_l, loss_pi_f, lp_l, lp_f = self._actor_loss(b, scene, alpha, fmf, n_valid)
         self.critic.requires_grad_(True)
-        lp_l, lp_f = lp_l.float(), lp_f.float()
-        ql_min, qf_min = ql_new.float().min(0).values, qf_new.float().min(0).values
-        loss_pi_l = (alpha[0] * lp_l - ql_min).mean()
-        loss_pi_f = ((alpha[1] * lp_f - qf_min) * fmf).sum() / n_valid
-        if c.bc_coef > 0:
-            bc_l = ((torch.tanh(dist_l[0].float()) - b["al"]) ** 2).sum(-1).mean()
-            bc_f = (((torch.tanh(dist_f[0].float()) - b["af"]) ** 2).sum(-1) * fmf).sum() / n_valid
-            loss_pi_l = loss_pi_l + c.bc_coef * bc_l
-            loss_pi_f = loss_pi_f + c.bc_coef * bc_f
         self.opt_actor.zero_grad(set_to_none=True)
         (loss_pi_l + loss_pi_f).backward()
         nn.utils.clip_grad_norm_(list(self.leader.parameters()) + list(self.follower.parameters()), c.grad_clip, foreach=True)
@@ -170,8 +140,56 @@ class ACMASAC(nn.Module):
         self.opt_alpha.step()
 
         self._soft_update_target()
-        out = torch.stack([loss_q_l, loss_q_f, loss_pi_l, loss_pi_f, alpha[0], alpha[1], q_l.mean(), -lp_l.mean()]).detach()
+        out = torch.stack([loss_q_l, loss_q_f, loss_pi_l, loss_pi_f, alpha[0], alpha[1], q_l_mean, -lp_l.mean()]).detach()
         return dict(zip(UPDATE_METRICS, out.tolist()))
+
+    def _autocast(self):
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.bf16)
+
+    def _targets(self, b, next_scene, alpha):
+        """Soft Bellman targets (B,) and (B, F) from the target twins at the next state, next actions from pi."""
+        c = self.cfg
+        with torch.no_grad(), self._autocast():
+            dist_l2, dist_f2 = fused.actors(self.leader, self.follower, next_scene)
+            a_l2, lp_l2 = squashed_sample(*dist_l2)
+            a_f2, lp_f2 = squashed_sample(*dist_f2)
+            tq_l, tq_f = fused.critic_values(self.critic_target, next_scene, a_l2, a_f2 * b["nfm"].unsqueeze(-1))
+            not_done = 1.0 - b["term"]
+            y_l = b["rl"] * c.reward_scale_leader + c.gamma * not_done * (tq_l.min(0).values.float() - alpha[0] * lp_l2.float())
+            y_f = b["rf"] * c.reward_scale_follower + c.gamma * not_done.unsqueeze(-1) * (
+                tq_f.min(0).values.float() - alpha[1] * lp_f2.float())
+        return y_l, y_f
+
+    def _critic_loss(self, b, scene, y_l, y_f, fmf, n_valid):
+        """Both twins' TD losses (leader, followers over the valid slots) and the mean Q_L."""
+        with self._autocast():
+            q_l, q_f = fused.critic_values(self.critic, scene, b["al"], b["af"])
+        q_l, q_f = q_l.float(), q_f.float()
+        loss_q_l = ((q_l - y_l) ** 2).mean(1).sum()
+        loss_q_f = (((q_f - y_f) ** 2) * fmf).sum((1, 2)).sum() / n_valid
+        return loss_q_l, loss_q_f, q_l.detach().mean()
+
+    def _actor_loss(self, b, scene, alpha, fmf, n_valid):
+        """Each role maximises its own Q with the other role's replayed action held fixed; the losses and
+        the new actions' log-probabilities."""
+        c = self.cfg
+        fm = b["fm"]
+        with self._autocast():
+            dist_l, dist_f = fused.actors(self.leader, self.follower, scene)
+            a_l, lp_l = squashed_sample(*dist_l)
+            a_f, lp_f = squashed_sample(*dist_f)
+            a_f = a_f * fm.unsqueeze(-1)
+            ql_new, qf_new = fused.policy_values(self.critic, scene, a_l, a_f, b["al"], b["af"])
+        lp_l, lp_f = lp_l.float(), lp_f.float()
+        ql_min, qf_min = ql_new.float().min(0).values, qf_new.float().min(0).values
+        loss_pi_l = (alpha[0] * lp_l - ql_min).mean()
+        loss_pi_f = ((alpha[1] * lp_f - qf_min) * fmf).sum() / n_valid
+        if c.bc_coef > 0:
+            bc_l = ((torch.tanh(dist_l[0].float()) - b["al"]) ** 2).sum(-1).mean()
+            bc_f = (((torch.tanh(dist_f[0].float()) - b["af"]) ** 2).sum(-1) * fmf).sum() / n_valid
+            loss_pi_l = loss_pi_l + c.bc_coef * bc_l
+            loss_pi_f = loss_pi_f + c.bc_coef * bc_f
+        return loss_pi_l, loss_pi_f, lp_l, lp_f
 
     @torch.no_grad()
     def _soft_update_target(self) -> None:

@@ -56,6 +56,15 @@ class Scene:
     weight: torch.Tensor
 
     @staticmethod
+    def pair(z_leader, z_followers, follower_mask, next_leader, next_followers, next_mask) -> tuple["Scene", "Scene"]:
+        """The Scenes of a batch and of its next states, prepared in one pass."""
+        both = Scene.of(torch.cat([z_leader, next_leader]), torch.cat([z_followers, next_followers]),
+                        torch.cat([follower_mask, next_mask]))
+        b = z_leader.shape[0]
+        fields = ("fl", "ff", "rel", "bias", "weight")
+        return (Scene(*(getattr(both, f)[:b] for f in fields)), Scene(*(getattr(both, f)[b:] for f in fields)))
+
+    @staticmethod
     @torch.no_grad()
     def of(z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor) -> "Scene":
         b, n_f = follower_mask.shape
@@ -113,29 +122,43 @@ def _per_head(w_geo: torch.Tensor, heads: int) -> torch.Tensor:
 def attention(block: nn.Module, query: torch.Tensor, ents: torch.Tensor, rel: torch.Tensor, bias: torch.Tensor,
               training: bool) -> torch.Tensor:
     """AttentionBlock / TwinAttention, factorised: query (M, B, Nq, E), ents (M, B, Nk, E), rel (B, Nq, Nk, R + 1),
-    bias (B, Nq, Nk) -> (M, B, Nq, E)."""
+    bias (B, Nq, Nk) -> (M, B, Nq, E).
+
+    Layouts are chosen for PyTorch's CPU kernels at these sizes: the 1/sqrt(d) scale is folded into the
+    query weights, the per-head products are batched matmuls over (member, batch, head), the geometry
+    products batched over (batch, query) with every member and head in one matrix, and the softmax runs
+    with the key axis outermost (over a last dimension of 6 it is about 20 times slower)."""
     m, b, nq, e = query.shape
     nk, r1, h = ents.shape[2], rel.shape[-1], HEADS
     d = e // h
+    scale = 1.0 / math.sqrt(d)
     wq, bq = _members(block.q)
     wkv, bkv = _members(block.kv)
     wr, br = _members(block.rel)
     wo, bo = _members(block.o)
-    q = _linear(query, wq, bq)  # (M, B, Nq, E)
-    kv = _linear(ents, wkv, bkv).view(m, b, nk, 2, h, d)
-    k, v = kv[:, :, :, 0], kv[:, :, :, 1]  # (M, B, Nk, H, d)
+    q = _linear(query, wq * scale, bq * scale)  # scaled queries (M, B, Nq, E)
+    k = _linear(ents, wkv[..., :e], bkv[..., :e])  # (M, B, Nk, E)
+    v = _linear(ents, wkv[..., e:], bkv[..., e:])
     geo_k = _per_head(torch.cat([wr[..., :e], br[..., :e]], dim=1), h)  # (M, E, H (R + 1))
     geo_v = _per_head(torch.cat([wr[..., e:], br[..., e:]], dim=1), h)
-    q_geo = torch.bmm(q.view(m, -1, e), geo_k).view(m, b, nq, h, r1)
-    qh = q.view(m, b, nq, h, d)
-    scores = torch.einsum("mbqhc,mbkhc->mbqhk", qh, k) + torch.matmul(q_geo, rel.transpose(-1, -2).unsqueeze(0))
-    scores = scores * (1.0 / math.sqrt(d)) + bias.unsqueeze(-2)  # (M, B, Nq, H, Nk)
-    w = torch.softmax(scores, dim=-1)
+    q_geo = torch.bmm(q.view(m, b * nq, e), geo_k).view(m, b, nq, h, r1)
+    if nq == 1:  # one query (the leader's): a product and a sum per head beat 2048 one-row matmuls by 3-4x
+        s_k = (q * k).view(m, b, nk, h, d).sum(-1).permute(2, 0, 1, 3).unsqueeze(-1)  # (Nk, M, B, H, 1)
+    else:
+        s_k = torch.matmul(q.view(m, b, nq, h, d).transpose(2, 3), k.view(m, b, nk, h, d).permute(0, 1, 3, 4, 2))
+        s_k = s_k.permute(4, 0, 1, 2, 3)  # (Nk, M, B, H, Nq)
+    rel_bq = rel.reshape(b * nq, nk, r1).to(q_geo.dtype)
+    q_geo = q_geo.permute(1, 2, 0, 3, 4).reshape(b * nq, m * h, r1)
+    s_g = torch.baddbmm(bias.reshape(b * nq, 1, nk).to(q_geo.dtype), q_geo, rel_bq.transpose(1, 2)).view(b, nq, m, h, nk)
+    scores = s_k.contiguous() + s_g.permute(4, 2, 0, 3, 1)  # (Nk, M, B, H, Nq)
+    w = torch.softmax(scores, dim=0)
     if training and DROPOUT > 0:
         w = nn.functional.dropout(w, DROPOUT, training=True)
-    ctx = torch.einsum("mbqhk,mbkhc->mbqhc", w, v).reshape(m, b * nq, e)
-    r_bar = torch.matmul(w, rel.unsqueeze(0))  # (M, B, Nq, H, R + 1): each head's weighted geometry
-    ctx = ctx + torch.bmm(r_bar.reshape(m, b * nq, h * r1), geo_v.transpose(1, 2))
+    ctx = torch.matmul(w.permute(1, 2, 3, 4, 0), v.view(m, b, nk, h, d).transpose(2, 3))  # (M, B, H, Nq, d)
+    ctx = ctx.transpose(2, 3).reshape(m, b * nq, e)
+    r_bar = torch.bmm(w.permute(2, 4, 1, 3, 0).reshape(b * nq, m * h, nk), rel_bq)  # each head's weighted geometry
+    r_bar = r_bar.view(b, nq, m, h * r1).permute(2, 0, 1, 3).reshape(m, b * nq, h * r1)
+    ctx = torch.baddbmm(ctx, r_bar, geo_v.transpose(1, 2))
     return query + _linear(ctx, wo, bo).view(m, b, nq, e)
 
 
