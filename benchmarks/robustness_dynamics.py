@@ -26,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from policies.evaluate import evaluate, load_policy  # torch-free for an exported folder
 from swarm_bridge.safety import SafetyParams
 
@@ -90,6 +92,22 @@ def row(name: str, s: dict) -> dict:
             "wall_s_per_episode": round(s["wall_s"] / max(episodes, 1), 1) if s.get("wall_s") is not None else None}
 
 
+def paired_fkr(base: dict, comp: dict, rounds: int = 10000) -> dict | None:
+    """The per-episode FKR gain of a compensated condition over its uncompensated twin on the same seeds: mean,
+    a 95% bootstrap interval (resampling episodes, seeded) and how many episodes improved."""
+    a = {r["seed"]: r["fkr"] for r in base.get("records", []) if r.get("fkr") is not None}
+    b = {r["seed"]: r["fkr"] for r in comp.get("records", []) if r.get("fkr") is not None}
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        return None
+    d = np.array([b[k] - a[k] for k in seeds])
+    rng = np.random.default_rng(0)
+    boot = d[rng.integers(0, len(d), (rounds, len(d)))].mean(axis=1)
+    return {"episodes": len(d), "fkr_gain_mean": round(float(d.mean()), 4),
+            "fkr_gain_ci": [round(float(x), 4) for x in np.percentile(boot, [2.5, 97.5])],
+            "episodes_improved": int((d > 0).sum())}
+
+
 def fmt(x, spec: str) -> str:
     return "-" if x is None else format(x, spec)
 
@@ -145,6 +163,7 @@ def main() -> None:
     names = ["sim"] + [c for c in a.conditions if c != "sim"]  # the simulator is always the reference
     t0 = time.monotonic()
     rows = []
+    summaries: dict[str, dict] = {}
     print(f"{'condition':<18} {'episodes':>8} {'SR':>6} {'FKR':>7} {'sep mean':>9} {'sep min':>8} {'s/episode':>10}  vs sim")
     for name in names:
         if name == "sim":
@@ -153,6 +172,7 @@ def main() -> None:
             s = reusable(out / name, a.policy, a.world, a.episodes, a.seed, safety) if a.reuse else None
             if s is None:
                 s = sitl_condition(a.policy, a.world, a.episodes, a.seed, a.speed, safety, CONDITIONS[name][1], out / name)
+        summaries[name] = s
         r = row(name, s)
         ref = rows[0] if rows else r
         r["sr_vs_sim_pp"] = None if r["sr"] is None else round(100.0 * (r["sr"] - ref["sr"]), 1)
@@ -169,6 +189,15 @@ def main() -> None:
                                        else round(100.0 * (r["sr"] - base["sr"]), 1))
         r["fkr_vs_sitl_unicycle_pp"] = (None if base is None or r["fkr"] is None or base["fkr"] is None
                                         else round(100.0 * (r["fkr"] - base["fkr"]), 1))
+    for r in rows:  # the fix against the same episodes without it
+        base = r["condition"].removesuffix("_comp")
+        if r["condition"].endswith("_comp") and base in summaries:
+            r["paired_vs_uncompensated"] = paired_fkr(summaries[base], summaries[r["condition"]])
+            p = r["paired_vs_uncompensated"]
+            if p:
+                print(f"{r['condition']}: FKR {p['fkr_gain_mean']:+.3f} per episode over {base} "
+                      f"[{p['fkr_gain_ci'][0]:+.3f}, {p['fkr_gain_ci'][1]:+.3f}], better in {p['episodes_improved']} of "
+                      f"{p['episodes']}")
     doc = {"policy": a.policy, "world": a.world, "episodes_per_condition": a.episodes, "speed": a.speed, "seed": a.seed,
            "safety": a.safety,
            "wind": {"speed": 3.0, "from_deg": 45.0, "gust": 1.5, "gust_tau": 2.0},
