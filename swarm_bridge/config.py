@@ -5,12 +5,11 @@ against the same schema."""
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Any
 
 from sim.config_schema import Choice, ConfigError, Flag, Number, Spec, Text, check_table, fail, read_toml
-from swarm_bridge.safety import SafetyParams
+from swarm_bridge.safety import SAFETY_SCHEMA, SafetyParams
 from swarm_bridge.setpoints import SETPOINT_KINDS
 
 # Every agent setting a file ([agent]) or a flag may set: bounds and choices declared once (sim.config_schema).
@@ -44,6 +43,7 @@ def check_agent(cfg: Any, where: str = "agent config") -> None:
             spec.check(value, where, key)
     if cfg.leader_lost_s < cfg.stale_s:
         raise fail(where, "leader_lost_s", f"a number >= stale_s = {cfg.stale_s}", cfg.leader_lost_s)
+    cfg.safety.validate(where)
 
 
 def load_agent_config(path: str | Path) -> dict[str, Any]:
@@ -69,20 +69,6 @@ def _safety_table(p: Path, table: Any) -> dict[str, Any]:
     """[safety]: `enabled` and the SafetyParams fields, validated; as AgentConfig keyword arguments."""
     if not isinstance(table, dict):
         raise ConfigError(f"{p}: [safety] must be a table")
-    known = {f.name for f in dataclasses.fields(SafetyParams)}
-    values: dict[str, float] = {}
-    enabled = True
-    for key, value in table.items():
-        if key == "enabled":
-            enabled = Flag().check(value, str(p), "safety.enabled")
-        elif key in known:  # the ranges are SafetyParams.validate's (swarm_bridge.safety), checked below
-            values[key] = Number().check(value, str(p), f"safety.{key}")
-        else:
-            raise ConfigError(f"{p}: unknown key(s) ['safety.{key}']; known keys are "
-                              f"{sorted('safety.' + k for k in known | {'enabled'})}")
-    params = SafetyParams(**values)
-    try:
-        params.validate()
-    except ValueError as exc:
-        raise ConfigError(f"{p}: {exc}") from None  # SafetyParams names the key (safety.<key>) and its range
-    return {"safety_enabled": enabled, "safety": params}
+    values = check_table({"enabled": Flag()} | SAFETY_SCHEMA, table, str(p), prefix="safety.")
+    enabled = values.pop("enabled", True)
+    return {"safety_enabled": enabled, "safety": SafetyParams(**values)}

@@ -41,11 +41,11 @@ over the sample's age), not by proof."""
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from sim.config_schema import Number, Spec
 from sim.contract import COLLISION_RADIUS, DT, FOLLOWER, FOLLOWER_LIMITS, LEADER, LEADER_LIMITS, SENSOR_RANGE, limit_arrays
 
 _TOL = 1e-9
@@ -68,15 +68,19 @@ class SafetyParams:
     trust_age_s: float = 0.3  # s, a teammate heard less recently may have lost its filter: we take it all
     buffer: float = 1.0  # m, added to every keep-out radius: a pair riding the boundary dips by up to this between ticks
 
-    def validate(self) -> None:
-        """Raise ValueError naming the first setting out of range."""
-        checks = {"d_safe": (0.5, 100.0), "margin": (0.0, 100.0), "obstacle_radius": (0.0, 500.0), "gamma": (0.01, 100.0),
-                  "horizon_s": (0.1, 60.0), "max_age_s": (0.0, 60.0), "share": (0.05, 1.0),
-                  "trust_age_s": (0.0, 60.0), "buffer": (0.0, 20.0)}
-        for key, (lo, hi) in checks.items():
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not lo <= v <= hi:
-                raise ValueError(f"safety.{key} must be a number in [{lo}, {hi}], got {v!r}")
+    def validate(self, where: str = "safety settings") -> None:
+        """Raise ConfigError (a ValueError) naming the first setting out of SAFETY_SCHEMA's range."""
+        for key, spec in SAFETY_SCHEMA.items():
+            spec.check(getattr(self, key), where, f"safety.{key}")
+
+
+# The filter's settings: bounds declared once (sim.config_schema), for the agent's [safety] table and SafetyParams.
+SAFETY_SCHEMA: dict[str, Spec] = {
+    "d_safe": Number(0.5, 100.0, unit="m"), "margin": Number(0.0, 100.0, unit="m"),
+    "obstacle_radius": Number(0.0, 500.0, unit="m"), "gamma": Number(0.01, 100.0, unit="1/s"),
+    "horizon_s": Number(0.1, 60.0, unit="s"), "max_age_s": Number(0.0, 60.0, unit="s"), "share": Number(0.05, 1.0),
+    "trust_age_s": Number(0.0, 60.0, unit="s"), "buffer": Number(0.0, 20.0, unit="m"),
+}
 
 
 @dataclass

@@ -178,3 +178,13 @@ def test_settings_are_validated():
         SafetyParams(share=0.0).validate()
     SafetyParams().validate()
     assert LEADER_LIMITS.v_min == 10.0  # the floor the docstring's turning radii are computed at
+
+
+def test_an_agent_config_with_filter_settings_out_of_range_is_refused():
+    """The filter's ranges are checked for an AgentConfig built in code too (SAFETY_SCHEMA), not only for a file."""
+    from sim.config_schema import ConfigError
+    from swarm_bridge.agent import AgentConfig
+
+    cfg = AgentConfig(uav_id=1, role="leader", connect="udpout:127.0.0.1:9", policy="p", safety=SafetyParams(share=0.0))
+    with pytest.raises(ConfigError, match=r"key 'safety.share': expected a number in \[0.05, 1.0\], got 0.0"):
+        cfg.validate()
