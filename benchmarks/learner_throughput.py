@@ -376,11 +376,15 @@ class LeanEagerSAC:
         self.q1, self.q2 = LeanQ(), LeanQ()
         self.t1, self.t2 = copy.deepcopy(self.q1).requires_grad_(False), copy.deepcopy(self.q2).requires_grad_(False)
         self.log_alpha = torch.full((2,), math.log(cfg.init_alpha), requires_grad=True)
+        self.make_optimizers()
+
+    def make_optimizers(self) -> None:
+        c = self.cfg
         self.actor_params = list(self.leader.parameters()) + list(self.follower.parameters())
         self.critic_params = list(self.q1.parameters()) + list(self.q2.parameters())
-        self.opt_actor = torch.optim.Adam(self.actor_params, lr=cfg.lr_actor)
-        self.opt_critic = torch.optim.Adam(self.critic_params, lr=cfg.lr_critic)
-        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha)
+        self.opt_actor = torch.optim.Adam(self.actor_params, lr=c.lr_actor)
+        self.opt_critic = torch.optim.Adam(self.critic_params, lr=c.lr_critic)
+        self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=c.lr_alpha)
 
     def modules(self) -> list[nn.Module]:
         return [self.leader, self.follower, self.q1, self.q2, self.t1, self.t2]
@@ -484,41 +488,45 @@ class LeanEagerSAC:
         return out
 
 
-def check_lean_equivalence(ours: ACMASAC, b: dict, seed: int = 0) -> dict[str, float]:
+def check_lean_equivalence(ours: ACMASAC, b: dict, dtype: torch.dtype = torch.float32, seed: int = 0) -> dict[str, float]:
     """One update of ours and of a LeanEagerSAC holding the same weights, both with fresh optimisers,
     on the same batch with the same noise (dropout off, the Gaussian draws made in the same order
-    from the same seed): the largest relative difference of every loss and of every parameter's
-    gradient (critic step, actor step, temperature). `ours` is not changed (a copy is updated)."""
-    ours = copy.deepcopy(ours)
+    from the same seed): the largest relative difference (max |ours - lean| / max |lean|, per tensor)
+    of every loss and of every parameter's gradient (critic step, actor step, temperature).
+
+    dtype float64 runs both in double precision, so what is left is the algebra (ours reassociates
+    sums; rounding is then ~1e-12); float32 is what the lean baseline runs (ours as configured, bf16
+    or not). `ours` is not changed (a copy is updated)."""
+    ours = copy.deepcopy(ours).to(dtype)
     ours._make_optimizers()
     lean = LeanEagerSAC(ours.cfg)
+    for m in lean.modules():
+        m.to(dtype)
+    lean.log_alpha = lean.log_alpha.detach().to(dtype).requires_grad_()
     lean.load_from(ours)
+    lean.make_optimizers()
+    b = {k: v.to(dtype) if v.is_floating_point() else v for k, v in b.items()}
     ours.eval()
     for m in lean.modules():
         m.eval()
-    try:
-        torch.manual_seed(seed)
-        m_ours = ours.update(b)
-        torch.manual_seed(seed)
-        m_lean = lean.update(b)
-    finally:
-        for m in lean.modules():
-            m.train()
+    torch.manual_seed(seed)
+    m_ours = ours.update(b)
+    torch.manual_seed(seed)
+    m_lean = lean.update(b)
 
     def rel(x: torch.Tensor, y: torch.Tensor) -> float:
-        return float((x - y).abs().max() / y.abs().max().clamp(min=1e-12))
+        return float((x.double() - y.double()).abs().max() / y.double().abs().max().clamp(min=1e-30))
 
-    out = {f"loss {k}": abs(m_ours[k] - m_lean[k]) / max(abs(m_lean[k]), 1e-12) for k in m_lean}
+    out = {k: abs(m_ours[k] - m_lean[k]) / max(abs(m_lean[k]), 1e-30) for k in m_lean}
     g_ours = {n: p.grad for n, p in ours.named_parameters()}
-    worst_actor = max(rel(g_ours[n], g) for n, g in lean.grads_in_our_layout().items())
-    worst_critic = 0.0
+    out["grad_actors"] = max(rel(g_ours[n], g) for n, g in lean.grads_in_our_layout().items())
+    worst = 0.0
     for t, q in enumerate((lean.q1, lean.q2)):
         for (_, p), src in zip(lean._named(q), lean._twin_params(ours.critic)):
             mine = src.grad[t].T if p.dim() == 2 else src.grad[t, 0]
-            worst_critic = max(worst_critic, rel(mine, p.grad))
-    out["grad actors (max over tensors)"] = worst_actor
-    out["grad critics (max over tensors)"] = worst_critic
-    out["grad log_alpha"] = rel(ours.log_alpha.grad, lean.log_alpha.grad)
+            worst = max(worst, rel(mine, p.grad))
+    out["grad_critics"] = worst
+    out["grad_log_alpha"] = rel(ours.log_alpha.grad, lean.log_alpha.grad)
     return out
 
 
@@ -550,35 +558,68 @@ def filled_replay(n: int, seed: int = 0) -> StageReplay:
 
 
 class Variant:
+    """One implementation's update, timed in wall-clock and in this thread's CPU time."""
+
     def __init__(self, name: str, update, sample) -> None:
         self.name, self.update, self.sample = name, update, sample
-        self.n, self.t = 0, 0.0
+        self.n, self.t, self.cpu = 0, 0.0, 0.0
+        self.rounds: list[tuple[int, float, float]] = []  # (updates, wall s, cpu s) per round
 
     def run_for(self, seconds: float) -> None:
-        t0 = time.perf_counter()
+        t0, c0, n0 = time.perf_counter(), time.thread_time(), self.n
         while time.perf_counter() - t0 < seconds:
             b = self.sample()  # sampling is part of an update step in training, so it is timed too
             self.update(b)
             self.n += 1
-        self.t += time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
+        self.t += wall
+        self.cpu += cpu
+        self.rounds.append((self.n - n0, wall, cpu))
 
     @property
     def rate(self) -> float:
         return self.n / self.t if self.t else float("nan")
 
+    @property
+    def cpu_rate(self) -> float:
+        return self.n / self.cpu if self.cpu else float("nan")
+
+    def round_rate(self, r: int) -> float:
+        n, wall, _ = self.rounds[r]
+        return n / wall
+
+
+def _equivalence(ours_by_precision: dict[str, ACMASAC], plain: PlainEagerSAC, b: dict) -> dict:
+    """The checks run before timing; refuses (returns None) when a baseline does not compute what ours does."""
+    out = {"plain_eval_outputs_max_abs_diff": check_same_computation(ours_by_precision["fp32"], plain, b)}
+    tolerances = {"float64": 1e-6, "float32": 1e-4, "bf16": 0.15}
+    for label, model, dtype in (("float64", ours_by_precision["fp32"], torch.float64),
+                                ("float32", ours_by_precision["fp32"], torch.float32),
+                                ("bf16", ours_by_precision["bf16"], torch.float32)):
+        diffs = check_lean_equivalence(model, b, dtype)
+        worst = max(diffs.values())
+        print(f"lean baseline vs ours ({label}): one update, same weights, batch and noise, dropout off: "
+              + ", ".join(f"{k} {v:.1e}" for k, v in diffs.items()) + f" (largest relative difference; tolerance {tolerances[label]:g})")
+        out[f"lean_max_rel_diff_{label}"] = worst
+        if not worst <= tolerances[label]:
+            print(f"the lean baseline does not compute what ours ({label}) does; refusing to compare", file=sys.stderr)
+            return None
+    print(f"plain baseline vs ours, eval-mode outputs (actions' mu/log_std, Q_L, Q_F; pair geometry off): max |diff| = "
+          f"{out['plain_eval_outputs_max_abs_diff']:.1e}")
+    if out["plain_eval_outputs_max_abs_diff"] > 1e-4:
+        print("the plain baseline does not compute what ours does; refusing to compare", file=sys.stderr)
+        return None
+    return out
+
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=40.0, help="timed seconds per variant (split over rounds)")
-    ap.add_argument("--rounds", type=int, default=4)
-    ap.add_argument("--threads", type=int, default=0,
-                    help="torch threads; 0 (default) = the cores not already busy by the 1-min load average, at least 1 "
-                         "(oversubscribed OpenMP threads, measured here, slow every variant several times over)")
+    ap.add_argument("--rounds", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for every variant (default 1: the figure of issue 11)")
     ap.add_argument("--batch", type=int, default=256)
     args = ap.parse_args(argv)
     cores = os.cpu_count() or 1
-    if args.threads <= 0:
-        args.threads = max(1, min(cores, cores - round(os.getloadavg()[0])))
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     rep = filled_replay(4096)
@@ -587,62 +628,68 @@ def main(argv: list[str] | None = None) -> int:
 
     ours32 = ACMASAC(base_cfg)
     ours16 = ACMASAC(SACConfig(**{**base_cfg.to_dict(), "bf16": True}))
-    ours1 = ACMASAC(SACConfig(**{**base_cfg.to_dict(), "bf16": True}))
-    plain = PlainEagerSAC(base_cfg)
-    # stage 5 batches (5 followers); the baseline pads to the global maximum, which at stage 5 is the same 5
+    ours16.load_state_dict(ours32.state_dict())
+    lean, plain = LeanEagerSAC(base_cfg), PlainEagerSAC(base_cfg)
+    # stage 5 batches (5 followers); the plain baseline pads to the global maximum, which at stage 5 is the same 5
     s5 = lambda: rep.sample(5, args.batch, 5, generator=gen)  # noqa: E731
-    s1_ours = lambda: rep.sample(1, args.batch, 1, generator=gen)  # noqa: E731
+    s1 = lambda: rep.sample(1, args.batch, 1, generator=gen)  # noqa: E731
 
-    diff = check_same_computation(ours32, plain, s5())
-    print(f"baseline vs ours, eval-mode outputs (actions' mu/log_std, Q_L, Q_F) on one batch: max |diff| = {diff:.2e}")
-    if diff > 1e-4:
-        print("the baseline does not compute what ours does; refusing to compare", file=sys.stderr)
+    checks = _equivalence({"fp32": ours32, "bf16": ours16}, plain, s5())
+    if checks is None:
         return 1
 
-    variants = [Variant("ours fp32", ours32.update, s5), Variant("ours bf16", ours16.update, s5),
-                Variant("plain eager (baseline)", plain.update, s5)]
+    variants = [Variant("ours bf16", ours16.update, s5), Variant("ours fp32", ours32.update, s5),
+                Variant("lean eager fp32 (baseline)", lean.update, s5), Variant("plain eager fp32 (old baseline)", plain.update, s5)]
     for v in variants:  # warm-up: allocator, oneDNN primitive caches, Adam state creation
         for _ in range(3):
             v.update(v.sample())
-    ours32_v, ours16_v, plain_v = variants
-    round_ratios = []
-    for r in range(args.rounds):  # interleaved, so background load changes hit every variant alike
-        before = [(v.n, v.t) for v in variants]
-        for v in variants:
+    ours16_v, ours32_v, lean_v, plain_v = variants
+    for r in range(args.rounds):  # interleaved, the order rotated, so background load changes hit every variant alike
+        order = variants[r % len(variants):] + variants[:r % len(variants)]
+        for v in order:
             v.run_for(args.seconds / args.rounds)
-        rates = [(v.n - n) / (v.t - t) for v, (n, t) in zip(variants, before)]
-        round_ratios.append(max(rates[0], rates[1]) / rates[2])
+        rates = [v.round_rate(r) for v in variants]
+        best = max(rates[0], rates[1])
         print(f"round {r + 1}/{args.rounds}: " + ", ".join(f"{v.name} {x:.2f}/s" for v, x in zip(variants, rates))
-              + f", ratio {round_ratios[-1]:.2f}x", flush=True)
+              + f"; ours / lean {best / rates[2]:.2f}x, ours / plain {best / rates[3]:.2f}x", flush=True)
     bf16_faster = ours16_v.rate >= ours32_v.rate
+    best = ours16_v if bf16_faster else ours32_v
     one = Variant("ours stage 1 (1 follower, " + ("bf16" if bf16_faster else "fp32") + ")",
-                  (ours1 if bf16_faster else ACMASAC(base_cfg)).update, s1_ours)
+                  ACMASAC(SACConfig(**{**base_cfg.to_dict(), "bf16": bf16_faster})).update, s1)
     for _ in range(3):
         one.update(one.sample())
-    one.run_for(max(args.seconds / 3, 5.0))
+    one.run_for(max(args.seconds / 4, 5.0))
 
-    best = ours16_v if bf16_faster else ours32_v
-    ratio = best.rate / plain_v.rate
+    per_round = lambda a, b: [round(a.round_rate(r) / b.round_rate(r), 2) for r in range(args.rounds)]  # noqa: E731
+    ratio_lean, ratio_plain = best.rate / lean_v.rate, best.rate / plain_v.rate
     print()
-    print(f"{'variant':<40} {'updates':>8} {'seconds':>8} {'updates/s':>10}")
+    print(f"{'variant':<40} {'updates':>8} {'wall s':>8} {'updates/s':>10} {'per CPU s':>10}")
     for v in variants + [one]:
-        print(f"{v.name:<40} {v.n:>8d} {v.t:>8.1f} {v.rate:>10.2f}")
-    print(f"\nbatch {args.batch}, 5 followers, paper profile (obs dim {OBS_DIM}), torch threads {args.threads}, "
-          f"torch {torch.__version__}; ours best = {best.name}; ratio vs plain eager = {ratio:.2f}x")
-    print(f"the baseline pads every batch to the global maximum of {MAX_F} followers, so at stage 1 it runs at its "
+        print(f"{v.name:<40} {v.n:>8d} {v.t:>8.1f} {v.rate:>10.2f} {v.cpu_rate:>10.2f}")
+    print(f"\nbatch {args.batch}, 5 followers, paper profile (obs dim {OBS_DIM}), torch threads {args.threads} for every variant, "
+          f"torch {torch.__version__}; ours best = {best.name}")
+    print(f"ratio vs lean eager = {ratio_lean:.2f}x (median of rounds {np.median(per_round(best, lean_v)):.2f}x; "
+          f"per CPU second {best.cpu_rate / lean_v.cpu_rate:.2f}x); ratio vs plain eager = {ratio_plain:.2f}x")
+    print(f"the plain baseline pads every batch to the global maximum of {MAX_F} followers, so at stage 1 it runs at its "
           f"5-follower rate: ours at stage 1 is {one.rate / plain_v.rate:.1f}x it")
     load = os.getloadavg()[0]
-    note = (f"absolute rates depend on the machine and its load (1-min load average {load:.1f} on {cores} cores during "
-            "this run); the ratio, measured in interleaved rounds of the same run, is the comparable figure")
+    note = (f"absolute rates depend on the machine and its load (1-min load average {load:.1f} on {cores} cores at the end "
+            "of this run); the ratios, measured in interleaved rounds of the same run, are the comparable figures")
     print("note: " + note)
     print(json.dumps({"updates_per_s": round(best.rate, 3), "updates_per_s_variant": "bf16" if bf16_faster else "fp32",
-                      "baseline_updates_per_s": round(plain_v.rate, 3), "ratio": round(ratio, 3),
+                      "lean_baseline_updates_per_s": round(lean_v.rate, 3), "ratio_vs_lean": round(ratio_lean, 3),
+                      "ratio_vs_lean_per_round": per_round(best, lean_v),
+                      "ratio_vs_lean_median_round": round(float(np.median(per_round(best, lean_v))), 3),
+                      "ratio_vs_lean_cpu_time": round(best.cpu_rate / lean_v.cpu_rate, 3),
+                      "baseline_updates_per_s": round(plain_v.rate, 3), "ratio": round(ratio_plain, 3),
+                      "ratio_per_round": per_round(best, plain_v),
                       "updates_per_s_fp32": round(ours32_v.rate, 3), "updates_per_s_bf16": round(ours16_v.rate, 3),
-                      "updates_per_s_1_follower": round(one.rate, 3), "ratio_per_round": [round(x, 2) for x in round_ratios],
+                      "updates_per_cpu_s": {v.name: round(v.cpu_rate, 3) for v in variants},
+                      "updates_per_s_1_follower": round(one.rate, 3),
                       "ratio_1_follower_vs_padded_baseline": round(one.rate / plain_v.rate, 3),
-                      "batch": args.batch, "followers": 5,
-                      "profile": PROFILE, "threads": args.threads, "load_average_1min": round(load, 2),
-                      "baseline_max_abs_diff": diff, "note": note}))
+                      "batch": args.batch, "followers": 5, "profile": PROFILE, "threads": args.threads,
+                      "seconds_per_variant": args.seconds, "rounds": args.rounds, "load_average_1min": round(load, 2),
+                      "equivalence": checks, "note": note}))
     return 0
 
 

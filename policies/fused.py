@@ -75,8 +75,8 @@ class Scene:
         own = torch.eye(n_f + 1, dtype=torch.bool, device=ent_ok.device)
         own[0, 0] = False  # the leader's own token is ent_ok[:, 0], valid anyway; followers' are forced valid
         valid = ent_ok.unsqueeze(1) | own  # row 0: the leader's query (actor and critic), rows 1..: the followers'
-        bias = torch.zeros(valid.shape, dtype=torch.float32).masked_fill_(~valid, MASK_FILL)
-        w = valid.float()
+        bias = torch.zeros(valid.shape, dtype=rel.dtype).masked_fill_(~valid, MASK_FILL)
+        w = valid.to(rel.dtype)
         return Scene(leader_features(z_leader), follower_features(z_followers), rel, bias, w / w.sum(-1, keepdim=True).clamp(min=1.0))
 
 
@@ -137,25 +137,40 @@ def attention(block: nn.Module, query: torch.Tensor, ents: torch.Tensor, rel: to
     wr, br = _members(block.rel)
     wo, bo = _members(block.o)
     q = _linear(query, wq * scale, bq * scale)  # scaled queries (M, B, Nq, E)
-    k = _linear(ents, wkv[..., :e], bkv[..., :e])  # (M, B, Nk, E)
-    v = _linear(ents, wkv[..., e:], bkv[..., e:])
+    wk, bk, wv, bv = wkv[..., :e], bkv[..., :e], wkv[..., e:], bkv[..., e:]
     geo_k = _per_head(torch.cat([wr[..., :e], br[..., :e]], dim=1), h)  # (M, E, H (R + 1))
     geo_v = _per_head(torch.cat([wr[..., e:], br[..., e:]], dim=1), h)
     q_geo = torch.bmm(q.view(m, b * nq, e), geo_k).view(m, b, nq, h, r1)
-    if nq == 1:  # one query (the leader's): a product and a sum per head beat 2048 one-row matmuls by 3-4x
-        s_k = (q * k).view(m, b, nk, h, d).sum(-1).permute(2, 0, 1, 3).unsqueeze(-1)  # (Nk, M, B, H, 1)
-    else:
-        s_k = torch.matmul(q.view(m, b, nq, h, d).transpose(2, 3), k.view(m, b, nk, h, d).permute(0, 1, 3, 4, 2))
-        s_k = s_k.permute(4, 0, 1, 2, 3)  # (Nk, M, B, H, Nq)
     rel_bq = rel.reshape(b * nq, nk, r1).to(q_geo.dtype)
     q_geo = q_geo.permute(1, 2, 0, 3, 4).reshape(b * nq, m * h, r1)
     s_g = torch.baddbmm(bias.reshape(b * nq, 1, nk).to(q_geo.dtype), q_geo, rel_bq.transpose(1, 2)).view(b, nq, m, h, nk)
+    if nq == 1:
+        # One query (the leader's): the query moves into entity space (q_h^T W_k,h, per head) instead of every
+        # entity into key space, and the weights average the entities before W_v: two small matmuls per
+        # side in place of the key and value projections of all 1 + F entities.
+        eye = torch.eye(h, dtype=wk.dtype, device=wk.device)
+        to_ent = (wk.transpose(1, 2).reshape(m, h, d, 1, e) * eye.view(1, h, 1, h, 1)).reshape(m, e, h * e)
+        q_bias = (q.view(m, b, h, d) * bk.view(m, 1, h, d)).sum(-1).view(m * b, h, 1)  # q_h . b_k,h
+        ents_mb = ents.reshape(m * b, nk, e)
+        s_k = torch.baddbmm(q_bias, torch.bmm(q.view(m, b, e), to_ent).view(m * b, h, e), ents_mb.transpose(1, 2))
+        s_k = s_k.view(m, b, h, nk).permute(3, 0, 1, 2).unsqueeze(-1)  # (Nk, M, B, H, 1)
+    else:
+        k = _linear(ents, wk, bk)  # (M, B, Nk, E)
+        s_k = torch.matmul(q.view(m, b, nq, h, d).transpose(2, 3), k.view(m, b, nk, h, d).permute(0, 1, 3, 4, 2))
+        s_k = s_k.permute(4, 0, 1, 2, 3)  # (Nk, M, B, H, Nq)
     scores = s_k.contiguous() + s_g.permute(4, 2, 0, 3, 1)  # (Nk, M, B, H, Nq)
     w = torch.softmax(scores, dim=0)
     if training and DROPOUT > 0:
         w = nn.functional.dropout(w, DROPOUT, training=True)
-    ctx = torch.matmul(w.permute(1, 2, 3, 4, 0), v.view(m, b, nk, h, d).transpose(2, 3))  # (M, B, H, Nq, d)
-    ctx = ctx.transpose(2, 3).reshape(m, b * nq, e)
+    if nq == 1:
+        w_mb = w.permute(1, 2, 3, 4, 0).reshape(m * b, h, nk)
+        ent_mean = torch.bmm(w_mb, ents_mb).view(m, b, h * e)  # each head's weighted entities
+        from_ent = (wv.reshape(m, e, h, d).transpose(1, 2).unsqueeze(3) * eye.view(1, h, 1, h, 1)).reshape(m, h * e, e)
+        ctx = torch.bmm(ent_mean, from_ent) + (w_mb.sum(-1).view(m, b, h, 1) * bv.view(m, 1, h, d)).view(m, b, e)
+    else:
+        v = _linear(ents, wv, bv)
+        ctx = torch.matmul(w.permute(1, 2, 3, 4, 0), v.view(m, b, nk, h, d).transpose(2, 3))  # (M, B, H, Nq, d)
+        ctx = ctx.transpose(2, 3).reshape(m, b * nq, e)
     r_bar = torch.bmm(w.permute(2, 4, 1, 3, 0).reshape(b * nq, m * h, nk), rel_bq)  # each head's weighted geometry
     r_bar = r_bar.view(b, nq, m, h * r1).permute(2, 0, 1, 3).reshape(m, b * nq, h * r1)
     ctx = torch.baddbmm(ctx, r_bar, geo_v.transpose(1, 2))
