@@ -290,19 +290,14 @@ class Agent:
 
         self._transition(State.ARMING)
         if fam.takeoff_in_setpoint_mode:  # ArduCopter: GUIDED first, then arm and take off inside it
-            await self._require(link.set_mode(fam.setpoint_mode), f"mode {fam.setpoint_mode}")
-        await self._require(link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1), "arm")
+            await self._require(link.start_setpoints(), f"mode {fam.setpoint_mode}")
+        await self._require(link.arm(), "arm")
         await self._until(lambda: st.armed, 5.0, "the heartbeat to report armed")
         link.boot.expect_armed = True  # from here on, a disarm nobody asked for means a new boot
 
         self._transition(State.TAKING_OFF)
-        if fam.name == "px4":  # PX4 takes p7 as AMSL and NaN for "default" (docs/mavlink.md)
-            alt = (st.home_amsl + cfg.altitude) if (cfg.altitude is not None and st.home_amsl is not None) else math.nan
-            params = [math.nan] * 6 + [alt]
-        else:
-            params = [0.0] * 6 + [cfg.altitude or 0.0]
-        await self._require(link.command(mavlink.MAV_CMD_NAV_TAKEOFF, *params), "takeoff")
-        await self._until(lambda: self._takeoff_done(fam.name), cfg.takeoff_timeout_s, "the end of the takeoff")
+        await self._require(link.takeoff(cfg.altitude), "takeoff")
+        await self._until(lambda: link.takeoff_done(cfg.altitude), cfg.takeoff_timeout_s, "the end of the takeoff")
         self.altitude_target = st.altitude
         self.log.info("uav %d: airborne at %.1f m", cfg.uav_id, st.altitude)
 
@@ -324,7 +319,7 @@ class Agent:
             return
         self._transition(State.ENGAGING)
         if fam.stream_before_mode or st.mode != fam.setpoint_mode:
-            await self._require(link.set_mode(fam.setpoint_mode), f"mode {fam.setpoint_mode}")
+            await self._require(link.start_setpoints(), f"mode {fam.setpoint_mode}")
         if self.state != State.ENGAGING:  # a failsafe fired meanwhile
             return
         self._transition(State.FLYING)
@@ -338,24 +333,15 @@ class Agent:
         if result != mavlink.MAV_RESULT_ACCEPTED:
             raise LinkError(f"{what} refused by the flight controller: {result_name(result)}")
 
-    def _takeoff_done(self, family: str) -> bool:
-        st = self.link.state
-        if not st.airborne or not math.isfinite(st.altitude):
-            return False
-        if family == "px4":
-            return st.mode != "TAKEOFF"  # PX4 leaves TAKEOFF for HOLD at the takeoff altitude
-        return self.cfg.altitude is None or st.altitude >= 0.95 * self.cfg.altitude
-
     async def _end(self, reason: str) -> None:
         fam = self.link.family
         if self.cfg.on_end == "land":
             self.link.boot.expect_armed = False  # landing ends in a disarm
             self._transition(State.LANDING, reason)
-            await self._require(self.link.command(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan,
-                                                  math.nan), "land")
+            await self._require(self.link.land(), "land")
         else:
             self._transition(State.HOLDING, reason)
-            await self._require(self.link.set_mode(fam.hold_mode), f"mode {fam.hold_mode}")
+            await self._require(self.link.hold(), f"mode {fam.hold_mode}")
 
     def _failsafe(self, reason: str) -> None:
         """Hold now: no further policy setpoints from this tick on; the mode request follows asynchronously."""
@@ -364,7 +350,7 @@ class Agent:
 
     async def _hold_request(self, reason: str) -> None:
         try:
-            await self._require(self.link.set_mode(self.link.family.hold_mode), f"mode {self.link.family.hold_mode}")
+            await self._require(self.link.hold(), f"mode {self.link.family.hold_mode}")
         except LinkError as exc:
             self._transition(State.HOLDING, f"{reason}; hold request failed: {exc}")
 

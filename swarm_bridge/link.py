@@ -291,6 +291,43 @@ class MavLink:
         return await self.command(mavlink.MAV_CMD_DO_SET_MODE, *self.family.do_set_mode_params(mode),
                                   timeout_s=timeout_s, retries=retries)
 
+    # ---- the flight controller's verbs, each in the family's dialect (modes.AutopilotFamily capability flags) ----
+    async def arm(self) -> int:
+        """MAV_CMD_COMPONENT_ARM_DISARM(1); the MAV_RESULT."""
+        return await self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+
+    async def takeoff(self, altitude_m: float | None) -> int:
+        """MAV_CMD_NAV_TAKEOFF to `altitude_m` above home (None: the flight controller's default); the MAV_RESULT.
+        A family that reads param7 as AMSL (PX4) gets home + altitude, or NaN for its default."""
+        st = self.state
+        if self.family.takeoff_altitude_amsl:
+            known = altitude_m is not None and st.home_amsl is not None
+            return await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 6),
+                                      (st.home_amsl + altitude_m) if known else math.nan)
+        return await self.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([0.0] * 6), altitude_m or 0.0)
+
+    def takeoff_done(self, altitude_m: float | None) -> bool:
+        """Airborne at the end of the takeoff: out of the TAKEOFF mode where the family ends it by a mode change,
+        else at 95% of the requested altitude (or airborne at all with the default altitude)."""
+        st = self.state
+        if not st.airborne or not math.isfinite(st.altitude):
+            return False
+        if self.family.takeoff_ends_with_mode_change:
+            return st.mode != "TAKEOFF"  # PX4 leaves TAKEOFF for HOLD at the takeoff altitude
+        return altitude_m is None or st.altitude >= 0.95 * altitude_m
+
+    async def start_setpoints(self) -> int:
+        """The family's setpoint mode (OFFBOARD, GUIDED), where SET_POSITION_TARGET_LOCAL_NED is flown."""
+        return await self.set_mode(self.family.setpoint_mode)
+
+    async def hold(self) -> int:
+        """The family's hold mode (HOLD, BRAKE): stop and keep the position."""
+        return await self.set_mode(self.family.hold_mode)
+
+    async def land(self) -> int:
+        """MAV_CMD_NAV_LAND where the vehicle is (NaN: its current position and yaw)."""
+        return await self.command(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+
     def send_setpoint(self, sp: Setpoint) -> None:
         """One SET_POSITION_TARGET_LOCAL_NED, now (non-blocking socket write)."""
         if self._conn is None or self.target_system is None:

@@ -31,6 +31,12 @@ class AutopilotFamily:
     land_mode: str
     takeoff_in_setpoint_mode: bool  # ArduCopter takes off inside GUIDED; PX4 has its own TAKEOFF mode
     stream_before_mode: bool  # PX4 refuses OFFBOARD unless setpoints already stream
+    # PX4 reads NAV_TAKEOFF's param7 as AMSL with NaN for "its default", ArduCopter as metres above home
+    takeoff_altitude_amsl: bool = False
+    # PX4 ends a takeoff by leaving its TAKEOFF mode (for HOLD); ArduCopter stays in GUIDED, so the altitude tells
+    takeoff_ends_with_mode_change: bool = False
+    # PX4's custom_mode packs main and sub mode into bytes 2 and 3 (DO_SET_MODE param2, param3); ArduPilot's is a number
+    custom_mode_bytes: bool = False
 
     def mode_name(self, custom_mode: int) -> str:
         for name, value in self.modes.items():
@@ -44,13 +50,14 @@ class AutopilotFamily:
             custom = self.modes[mode]
         except KeyError:
             raise ValueError(f"{self.name} has no mode {mode!r}; known: {sorted(self.modes)}") from None
-        if self.name == "px4":
+        if self.custom_mode_bytes:
             return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float((custom >> 16) & 0xFF), float((custom >> 24) & 0xFF)
         return float(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(custom), 0.0
 
 
 PX4 = AutopilotFamily("px4", PX4_MODES, "OFFBOARD", "HOLD", "LAND", takeoff_in_setpoint_mode=False,
-                      stream_before_mode=True)
+                      stream_before_mode=True, takeoff_altitude_amsl=True, takeoff_ends_with_mode_change=True,
+                      custom_mode_bytes=True)
 # BRAKE is what MAVSDK 4.1 sends for "hold" on ArduCopter (docs/mavlink.md): stop now, hold position.
 ARDUPILOT = AutopilotFamily("ardupilot", ARDUCOPTER_MODES, "GUIDED", "BRAKE", "LAND", takeoff_in_setpoint_mode=True,
                             stream_before_mode=False)
