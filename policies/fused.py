@@ -103,7 +103,7 @@ def stacked_encoders(encoders: list[nn.Sequential], x: torch.Tensor) -> torch.Te
     b1 = torch.stack([e[0].bias for e in encoders]).unsqueeze(1)
     w2 = torch.stack([e[2].weight.t() for e in encoders])
     b2 = torch.stack([e[2].bias for e in encoders]).unsqueeze(1)
-    h = torch.relu(torch.baddbmm(b1, x.expand(len(encoders), *x.shape), w1))
+    h = torch.baddbmm(b1, x.expand(len(encoders), *x.shape), w1).relu_()  # in place: baddbmm's backward keeps no output
     return torch.baddbmm(b2, h, w2)
 
 
@@ -138,8 +138,8 @@ def attention(block: nn.Module, query: torch.Tensor, ents: torch.Tensor, rel: to
     wo, bo = _members(block.o)
     q = _linear(query, wq * scale, bq * scale)  # scaled queries (M, B, Nq, E)
     wk, bk, wv, bv = wkv[..., :e], bkv[..., :e], wkv[..., e:], bkv[..., e:]
-    geo_k = _per_head(torch.cat([wr[..., :e], br[..., :e]], dim=1), h)  # (M, E, H (R + 1))
-    geo_v = _per_head(torch.cat([wr[..., e:], br[..., e:]], dim=1), h)
+    geo = _per_head(torch.cat([wr, br], dim=1), 2 * h)  # keys' and values' heads: (M, 2E, 2H (R + 1)), block diagonal
+    geo_k, geo_v = geo[:, :e, :h * r1], geo[:, e:, h * r1:]  # (M, E, H (R + 1)) each
     q_geo = torch.bmm(q.view(m, b * nq, e), geo_k).view(m, b, nq, h, r1)
     rel_bq = rel.reshape(b * nq, nk, r1).to(q_geo.dtype)
     q_geo = q_geo.permute(1, 2, 0, 3, 4).reshape(b * nq, m * h, r1)
@@ -155,7 +155,7 @@ def attention(block: nn.Module, query: torch.Tensor, ents: torch.Tensor, rel: to
         s_k = torch.baddbmm(q_bias, torch.bmm(q.view(m, b, e), to_ent).view(m * b, h, e), ents_mb.transpose(1, 2))
         s_k = s_k.view(m, b, h, nk).permute(3, 0, 1, 2).unsqueeze(-1)  # (Nk, M, B, H, 1)
     else:
-        k = _linear(ents, wk, bk)  # (M, B, Nk, E)
+        k, v = _linear(ents, wkv, bkv).view(m, b, nk, 2, e).unbind(3)  # (M, B, Nk, E) each
         s_k = torch.matmul(q.view(m, b, nq, h, d).transpose(2, 3), k.view(m, b, nk, h, d).permute(0, 1, 3, 4, 2))
         s_k = s_k.permute(4, 0, 1, 2, 3)  # (Nk, M, B, H, Nq)
     scores = s_k.contiguous() + s_g.permute(4, 2, 0, 3, 1)  # (Nk, M, B, H, Nq)
@@ -168,7 +168,6 @@ def attention(block: nn.Module, query: torch.Tensor, ents: torch.Tensor, rel: to
         from_ent = (wv.reshape(m, e, h, d).transpose(1, 2).unsqueeze(3) * eye.view(1, h, 1, h, 1)).reshape(m, h * e, e)
         ctx = torch.bmm(ent_mean, from_ent) + (w_mb.sum(-1).view(m, b, h, 1) * bv.view(m, 1, h, d)).view(m, b, e)
     else:
-        v = _linear(ents, wv, bv)
         ctx = torch.matmul(w.permute(1, 2, 3, 4, 0), v.view(m, b, nk, h, d).transpose(2, 3))  # (M, B, H, Nq, d)
         ctx = ctx.transpose(2, 3).reshape(m, b * nq, e)
     r_bar = torch.bmm(w.permute(2, 4, 1, 3, 0).reshape(b * nq, m * h, nk), rel_bq)  # each head's weighted geometry

@@ -400,3 +400,64 @@ def test_bc_coef_must_not_be_negative():
 
     with pytest.raises(ConfigError, match="sac.bc_coef.*>= 0"):
         build_train_config({"sac": {"bc_coef": -0.1}})
+
+
+# -- the update's fused passes (policies.fused) against the modules ---------------------------
+@pytest.mark.parametrize("method", ["attention", "mean_pool"])
+@pytest.mark.parametrize("profile,f", [("paper", 1), ("paper", 4), ("extended", 3)])
+def test_fused_passes_equal_the_modules(method, profile, f):
+    """What ACMASAC.update runs (policies.fused) against the modules' own forward, outputs and gradients
+    (actions and weights), eval mode, float32; teammates close, so the pair-geometry term is live."""
+    from policies import fused
+    from policies.networks import AttentionBlock, TwinAttention
+    from policies.pooling import MeanPoolBlock, TwinMeanPool
+
+    blocks = (AttentionBlock, TwinAttention) if method == "attention" else (MeanPoolBlock, TwinMeanPool)
+    torch.manual_seed(11)
+    leader, follower, critic = LeaderActor(profile, blocks[0]).eval(), FollowerActor(profile, blocks[0]).eval(), \
+        TwinCritic(profile, blocks[1]).eval()
+    zl, zf, fm, al, af = observations(10, f, obs_dim(profile), seed=12)
+    zf[..., :2] = zl[:, None, :2] + torch.randn(10, f, 2) * 8.0
+    fm[:, 0] = True
+    _, _, _, al2, af2 = observations(10, f, obs_dim(profile), seed=13)
+    sc = fused.Scene.of(zl, zf, fm)
+
+    def grads(out, mods):
+        loss = sum((o * torch.linspace(0.5, 1.5, o.numel()).view(o.shape)).sum() for o in out)
+        params = [p for m in mods for p in m.parameters()]
+        return torch.autograd.grad(loss, params)
+
+    def same(a, b):
+        for x, y in zip(a, b):
+            torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
+
+    (ml, sl), (mf, sf) = fused.actors(leader, follower, sc)
+    ref = (*leader(zl, zf, fm), *follower(zl, zf, fm))
+    same((ml, sl, mf[fm], sf[fm]), (ref[0], ref[1], ref[2][fm], ref[3][fm]))
+    same(grads((ml, sl, mf * fm[..., None], sf * fm[..., None]), [leader, follower]),
+         grads((ref[0], ref[1], ref[2] * fm[..., None], ref[3] * fm[..., None]), [leader, follower]))
+    q = fused.critic_values(critic, sc, al, af)
+    q_ref = critic(zl, zf, fm, al, af)
+    same((q[0], q[1] * fm), (q_ref[0], q_ref[1] * fm))
+    same(grads((q[0], q[1] * fm), [critic]), grads((q_ref[0], q_ref[1] * fm), [critic]))
+    critic.requires_grad_(False)
+    a1, f1, a2, f2 = (t.clone().requires_grad_() for t in (al2, af2, al2, af2))
+    pv = fused.policy_values(critic, sc, a1, f1, al, af)
+    pv_ref = critic.policy_values(zl, zf, fm, a2, f2, al, af)
+    same((pv[0], pv[1] * fm), (pv_ref[0], pv_ref[1] * fm))
+    same(torch.autograd.grad(pv[0].sum() + (pv[1] * fm).sum(), [a1, f1]),
+         torch.autograd.grad(pv_ref[0].sum() + (pv_ref[1] * fm).sum(), [a2, f2]))
+
+
+def test_update_equals_the_lean_baseline():
+    """One ACMASAC.update against the benchmark's lean eager baseline (plain modules, per-pair keys and
+    values, two separate twins): same losses and gradients, in float64 (the algebra) and float32."""
+    spec = importlib.util.spec_from_file_location("learner_throughput", ROOT / "benchmarks" / "learner_throughput.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    torch.manual_seed(0)
+    rep = bench.filled_replay(64)
+    b = rep.sample(4, 32, 4, generator=torch.Generator().manual_seed(2))
+    ours = ACMASAC(SACConfig(profile="paper", batch_size=32))
+    assert max(bench.check_lean_equivalence(ours, b, torch.float64).values()) < 1e-6
+    assert max(bench.check_lean_equivalence(ours, b, torch.float32).values()) < 1e-4
