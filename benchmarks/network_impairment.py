@@ -87,10 +87,22 @@ def sitl_condition(a, loss: float, delay: float, out: Path, done_before: int, to
     return read_condition(a, loss, delay, out, rc, time.monotonic() - tc)
 
 
+def emulator_slips(out: Path) -> list[float]:
+    """Per episode, the seconds the emulator fell behind its wall-clock schedule (its 'stopped' line): above 0 the
+    machine did not give the flight stack the CPU it needed, and the episode measured the load, not the network."""
+    slips = []
+    for log in sorted(out.glob("episodes/*/emulator.log")):
+        for line in log.read_text(errors="replace").splitlines():
+            if '"event": "stopped"' in line:
+                slips.append(float(json.loads(line).get("slipped_s", 0.0)))
+    return slips
+
+
 def read_condition(a, loss: float, delay: float, out: Path, rc: int | None, wall_s: float | None) -> dict:
     """One condition's entry, from the summary.json its swarm-sitl run wrote."""
     doc = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
     records = doc.get("records", [])
+    slips = emulator_slips(out)
     outcomes: dict[str, int] = {}
     for r in records:
         name = r.get("outcome_name") or ("error" if r.get("error") else "unknown")
@@ -106,6 +118,8 @@ def read_condition(a, loss: float, delay: float, out: Path, rc: int | None, wall
             "failsafes": failsafes(records), "relay_datagrams": relay,
             "relay_drop_rate": relay["dropped"] / relay["seen"] if relay["seen"] else None,
             "outcomes": outcomes, "collisions_by_cause": doc.get("collisions_by_cause"),
+            "cpu_starved_episodes": sum(x > 0.05 for x in slips),
+            "emulator_slipped_s_max": max(slips, default=None),
             "errors": doc.get("errors", []), "exit_code": rc, "wall_s": None if wall_s is None else round(wall_s, 1),
             "seed": a.seed, "speed": a.speed, "out": str(out)}
 
@@ -174,8 +188,10 @@ def main(argv: list[str] | None = None) -> int:
                                                       c.get("wall_s")).items() if k not in ("seed", "speed")})
 
     def have(loss: float, delay: float) -> bool:
-        return any(c["loss"] == loss and c["delay_ms"] == delay and c["episodes"] == a.episodes and
-                   c.get("seed") == a.seed and c.get("speed") == a.speed and not c.get("errors") for c in conds)
+        # an episode that could not be flown (e.g. never started at 50 % loss) is a result too, kept in `errors`
+        return any(c["loss"] == loss and c["delay_ms"] == delay and c.get("seed") == a.seed and c.get("speed") == a.speed
+                   and c["episodes"] + len(c.get("errors") or []) == a.episodes and c.get("exit_code") in (0, 1)
+                   for c in conds)
 
     # the conditions the issue's bar reads first, then the loss axis at 50 ms, then the rest
     grid = [(l_, d) for d in a.delays for l_ in a.losses]
