@@ -1,22 +1,30 @@
-"""Learner throughput: AC-MASAC gradient updates per second against a plain eager version of the same update.
+"""Learner throughput: AC-MASAC gradient updates per second against two eager versions of the same update.
 
-Usage: python benchmarks/learner_throughput.py [--seconds 40] [--threads N] [--batch 256]
+Usage: python benchmarks/learner_throughput.py [--seconds 40] [--rounds 8] [--threads 1] [--batch 256]
 
 Paper-sized networks (encoders in -> 256 -> ReLU -> 128, E = 128, 4 heads, dropout 0.1, heads
 128 -> ReLU -> out, twin Q), paper observation profile (obs dim 7), batch 256, 5 followers, batches
-drawn from a StageReplay filled with random but plausible transitions. Variants:
+drawn from a StageReplay filled with random but plausible transitions. Every variant runs on the
+same number of torch threads (default 1). Variants:
 
-- ours fp32 and ours bf16: `policies.acmasac.ACMASAC.update`;
+- ours bf16 and ours fp32: `policies.acmasac.ACMASAC.update` (its fused passes, policies/fused.py);
 - ours at stage 1 (1 follower, the faster of the two precisions);
-- baseline: the same update written the way one would first write it (`PlainEagerSAC` below):
-  nn.MultiheadAttention per branch, two separate critic modules called one after the other, Python
-  loops over followers, critic weight gradients computed (and thrown away) in the actor step,
-  batches padded to the global maximum follower count, separate critic calls per actor loss.
+- lean baseline (`LeanEagerSAC`, the figure issue 11 asks for): the same update, pair geometry
+  included, written plainly and without waste: eager fp32, nn.Linear layers, each twin its own
+  module, keys and values projected once per entity plus each pair's geometry, every follower at
+  once, no critic weight gradients in the actor step, one critic call per actor loss and twin;
+- plain baseline (`PlainEagerSAC`, the older row): nn.MultiheadAttention per branch, two critic
+  modules called one after the other, Python loops over followers, critic weight gradients
+  computed (and thrown away) in the actor step, batches padded to the global maximum follower
+  count, separate critic calls per actor loss; it has no pair-geometry term.
 
-Before timing, the baseline is loaded with our weights and checked to compute the same actions and
-Q values (eval mode), so the two really are the same computation. The variants are timed in
-interleaved rounds so that a change of background load hits all of them alike; the ratio measured in
-one run is the figure that matters when the machine is shared. The last line printed is one JSON object."""
+Before timing, the lean baseline and ours run one update from the same weights on the same batch
+with the same noise (dropout off) and must agree on every loss and every parameter's gradient: in
+float64 (the algebra), float32 and bf16 (ours) against float32 (lean), each to its tolerance. The
+plain baseline is loaded with our weights and checked to compute the same actions and Q values
+(eval mode, pair geometry off). The variants are timed in interleaved rounds, the order rotated,
+so that a change of background load hits all of them alike; rates are given per wall-clock second
+and per CPU second of the benchmark's thread. The last line printed is one JSON object."""
 
 from __future__ import annotations
 

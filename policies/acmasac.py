@@ -1,8 +1,12 @@
 """AC-MASAC: multi-agent soft actor-critic with role-aware attention (docs/world.md, Learner).
 
 One dataclass of hyperparameters, one learner class, one update function to read top to bottom.
-The update is made fast without changing what it computes: twin critics as one batched pass,
-critic weight gradients skipped in the actor step, batches padded only to the stage's followers."""
+The update is made fast without changing what it computes: it runs the networks through
+policies/fused.py (pair geometry factorised out of the per-pair keys and values, inputs prepared
+once per batch, encoders sharing an input batched, CPU-friendly layouts; the modules' own forward
+stays the reference for acting and export), twin critics as one batched pass, critic weight
+gradients skipped in the actor step, batches padded only to the stage's followers, bf16 autocast
+where configured (sac.bf16, the recipe's choice: benchmarks/learner_throughput.py measures both)."""
 
 from __future__ import annotations
 

@@ -116,6 +116,14 @@ def _per_head(w_geo: torch.Tensor, heads: int) -> torch.Tensor:
     return (w_geo.transpose(1, 2).reshape(m, heads, d, 1, r1) * eye.view(1, heads, 1, heads, 1)).reshape(m, e, heads * r1)
 
 
+def _dropout(w: torch.Tensor) -> torch.Tensor:
+    """nn.functional.dropout(w, DROPOUT) with the mask drawn from uniforms (the same distribution; on this
+    CPU half the time of the Bernoulli draws dropout makes). The scale is applied as a Python float, as
+    dropout applies it, so bf16 weights are rounded once, as there."""
+    keep = torch.rand(w.shape, dtype=torch.float32, device=w.device) >= DROPOUT
+    return w * keep * (1.0 / (1.0 - DROPOUT))
+
+
 # ---------------------------------------------------------------------------------------------
 # Mixing blocks
 # ---------------------------------------------------------------------------------------------
@@ -143,25 +151,27 @@ def attention(block: nn.Module, query: torch.Tensor, ents: torch.Tensor, rel: to
     q_geo = torch.bmm(q.view(m, b * nq, e), geo_k).view(m, b, nq, h, r1)
     rel_bq = rel.reshape(b * nq, nk, r1).to(q_geo.dtype)
     q_geo = q_geo.permute(1, 2, 0, 3, 4).reshape(b * nq, m * h, r1)
-    s_g = torch.baddbmm(bias.reshape(b * nq, 1, nk).to(q_geo.dtype), q_geo, rel_bq.transpose(1, 2)).view(b, nq, m, h, nk)
+    s_g = torch.baddbmm(bias.reshape(b * nq, 1, nk).to(q_geo.dtype), q_geo, rel_bq.transpose(1, 2))
+    s_g = s_g.view(b, nq, m, h, nk).permute(2, 0, 3, 1, 4).reshape(m * b * h, nq, nk)  # (M B H, Nq, Nk)
     if nq == 1:
         # One query (the leader's): the query moves into entity space (q_h^T W_k,h, per head) instead of every
         # entity into key space, and the weights average the entities before W_v: two small matmuls per
         # side in place of the key and value projections of all 1 + F entities.
         eye = torch.eye(h, dtype=wk.dtype, device=wk.device)
         to_ent = (wk.transpose(1, 2).reshape(m, h, d, 1, e) * eye.view(1, h, 1, h, 1)).reshape(m, e, h * e)
-        q_bias = (q.view(m, b, h, d) * bk.view(m, 1, h, d)).sum(-1).view(m * b, h, 1)  # q_h . b_k,h
+        q_bias = (q.view(m, b, h, d) * bk.view(m, 1, h, d)).sum(-1).view(m * b * h, 1, 1)  # q_h . b_k,h
         ents_mb = ents.reshape(m * b, nk, e)
-        s_k = torch.baddbmm(q_bias, torch.bmm(q.view(m, b, e), to_ent).view(m * b, h, e), ents_mb.transpose(1, 2))
-        s_k = s_k.view(m, b, h, nk).permute(3, 0, 1, 2).unsqueeze(-1)  # (Nk, M, B, H, 1)
+        q_ent = torch.bmm(q.view(m, b, e), to_ent).view(m * b, h, e)
+        s_k = torch.baddbmm(s_g.view(m * b, h, nk) + q_bias.view(m * b, h, 1), q_ent, ents_mb.transpose(1, 2))
     else:
         k, v = _linear(ents, wkv, bkv).view(m, b, nk, 2, e).unbind(3)  # (M, B, Nk, E) each
-        s_k = torch.matmul(q.view(m, b, nq, h, d).transpose(2, 3), k.view(m, b, nk, h, d).permute(0, 1, 3, 4, 2))
-        s_k = s_k.permute(4, 0, 1, 2, 3)  # (Nk, M, B, H, Nq)
-    scores = s_k.contiguous() + s_g.permute(4, 2, 0, 3, 1)  # (Nk, M, B, H, Nq)
+        qh = q.view(m, b, nq, h, d).transpose(2, 3).reshape(m * b * h, nq, d)
+        kh = k.view(m, b, nk, h, d).permute(0, 1, 3, 4, 2).reshape(m * b * h, d, nk)
+        s_k = torch.baddbmm(s_g, qh, kh)  # every score term, (M B H, Nq, Nk)
+    scores = s_k.view(m, b, h, nq, nk).permute(4, 0, 1, 2, 3).contiguous()  # (Nk, M, B, H, Nq)
     w = torch.softmax(scores, dim=0)
     if training and DROPOUT > 0:
-        w = nn.functional.dropout(w, DROPOUT, training=True)
+        w = _dropout(w)
     if nq == 1:
         w_mb = w.permute(1, 2, 3, 4, 0).reshape(m * b, h, nk)
         ent_mean = torch.bmm(w_mb, ents_mb).view(m, b, h * e)  # each head's weighted entities
@@ -234,7 +244,8 @@ def _branches(critic, sc: Scene, e_l_query, e_f_keys, e_l_key, e_f_query, a_lead
     training = critic.training
     ents_l = torch.cat([e_l_query.unsqueeze(2), e_f_keys], dim=2)
     ctx_l = mix(critic.attn_leader, e_l_query.unsqueeze(2), ents_l, sc, slice(0, 1), training)[:, :, 0]
-    ents_f = torch.cat([e_l_key.unsqueeze(2), e_f_query], dim=2)
+    same_set = e_l_key is e_l_query and e_f_query is e_f_keys  # critic_values: both branches see one entity set
+    ents_f = ents_l if same_set else torch.cat([e_l_key.unsqueeze(2), e_f_query], dim=2)
     ctx_f = mix(critic.attn_follower, e_f_query, ents_f, sc, slice(1, None), training)
     q_l = critic.head_leader(torch.cat([ctx_l, a_leader.expand(2, b, 2)], -1))[..., 0]
     q_f = critic.head_follower(torch.cat([ctx_f, a_followers.expand(2, b, n_f, 2)], -1))[..., 0]
