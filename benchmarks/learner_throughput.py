@@ -573,16 +573,20 @@ class Variant:
         self.n, self.t, self.cpu = 0, 0.0, 0.0
         self.rounds: list[tuple[int, float, float]] = []  # (updates, wall s, cpu s) per round
 
-    def run_for(self, seconds: float) -> None:
-        t0, c0, n0 = time.perf_counter(), time.thread_time(), self.n
-        while time.perf_counter() - t0 < seconds:
-            b = self.sample()  # sampling is part of an update step in training, so it is timed too
-            self.update(b)
-            self.n += 1
+    def step(self) -> None:
+        """One update (its batch sampled, as in training), added to the current round."""
+        t0, c0 = time.perf_counter(), time.thread_time()
+        self.update(self.sample())
         wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
-        self.t += wall
-        self.cpu += cpu
-        self.rounds.append((self.n - n0, wall, cpu))
+        self.n, self.t, self.cpu = self.n + 1, self.t + wall, self.cpu + cpu
+        n, w, c = self.rounds[-1]
+        self.rounds[-1] = (n + 1, w + wall, c + cpu)
+
+    def run_for(self, seconds: float) -> None:
+        self.rounds.append((0, 0.0, 0.0))
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            self.step()
 
     @property
     def rate(self) -> float:
@@ -622,7 +626,8 @@ def _equivalence(ours_by_precision: dict[str, ACMASAC], plain: PlainEagerSAC, b:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seconds", type=float, default=40.0, help="timed seconds per variant (split over rounds)")
+    ap.add_argument("--seconds", type=float, default=40.0,
+                    help="timed seconds per variant on average (the variants take turns, one update each)")
     ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--threads", type=int, default=1, help="torch threads for every variant (default 1: the figure of issue 11)")
     ap.add_argument("--batch", type=int, default=256)
@@ -652,10 +657,16 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(3):
             v.update(v.sample())
     ours16_v, ours32_v, lean_v, plain_v = variants
-    for r in range(args.rounds):  # interleaved, the order rotated, so background load changes hit every variant alike
+    for r in range(args.rounds):
+        # Interleaved one update at a time (the order rotated each round), so that load from other jobs, which
+        # comes in bursts of seconds on a shared machine, hits every variant alike.
+        for v in variants:
+            v.rounds.append((0, 0.0, 0.0))
         order = variants[r % len(variants):] + variants[:r % len(variants)]
-        for v in order:
-            v.run_for(args.seconds / args.rounds)
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < args.seconds * len(variants) / args.rounds:
+            for v in order:
+                v.step()
         rates = [v.round_rate(r) for v in variants]
         best = max(rates[0], rates[1])
         print(f"round {r + 1}/{args.rounds}: " + ", ".join(f"{v.name} {x:.2f}/s" for v, x in zip(variants, rates))
