@@ -353,3 +353,11 @@ def test_explore_false_flies_the_mean_action(tmp_path):
             assert not np.allclose(a1, a2)
         else:
             assert np.array_equal(a1, a2) and np.array_equal(a1, trainer.learner.act(zl, zf, fm, deterministic=True))
+
+
+def test_the_shielded_recipe_is_the_recipe_with_the_shield():
+    """configs/train/acmasac_shield.toml differs from the recipe in run.shield alone."""
+    base = load_train_config(CONFIG).to_dict()
+    shielded = load_train_config(str(ROOT / "configs" / "train" / "acmasac_shield.toml")).to_dict()
+    diff = {(t, k) for t in ("run", "sac", "curriculum") for k in base[t] if base[t][k] != shielded[t][k]}
+    assert diff == {("run", "shield")} and shielded["run"]["shield"] is True
