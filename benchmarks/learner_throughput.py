@@ -9,7 +9,7 @@ same number of torch threads (default 1). Variants:
 
 - ours bf16 and ours fp32: `policies.acmasac.ACMASAC.update` (its fused passes, policies/fused.py);
 - ours at stage 1 (1 follower, the faster of the two precisions);
-- lean baseline (`LeanEagerSAC`, the figure issue 11 asks for): the same update, pair geometry
+- lean baseline (`LeanEagerSAC`, the reference the learner-speed bar is measured against): the same update, pair geometry
   included, written plainly and without waste: eager fp32, nn.Linear layers, each twin its own
   module, keys and values projected once per entity plus each pair's geometry, every follower at
   once, no critic weight gradients in the actor step, one critic call per actor loss and twin;
@@ -629,7 +629,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=40.0,
                     help="timed seconds per variant on average (the variants take turns, one update each)")
     ap.add_argument("--rounds", type=int, default=8)
-    ap.add_argument("--threads", type=int, default=1, help="torch threads for every variant (default 1: the figure of issue 11)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for every variant (default 1: the bar's figure)")
     ap.add_argument("--batch", type=int, default=256)
     args = ap.parse_args(argv)
     cores = os.cpu_count() or 1
