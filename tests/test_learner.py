@@ -376,7 +376,7 @@ def test_bc_term_pulls_the_mean_actions_to_the_replayed_ones():
     rep.add(1, {"zl": zl, "zf": zf, "fm": fm, "al": al, "af": af, "rl": rng.normal(0, 50, 256),
                 "rf": rng.normal(0, 50, (256, MAXF)) * fm, "nzl": zl + 1, "nzf": zf + 1, "nfm": fm,
                 "term": np.zeros(256, np.float32)})
-    batch = rep.sample(1, 256, MAXF)
+    batch = rep.sample(1, 256, MAXF, generator=torch.Generator().manual_seed(1))  # not the global RNG: test order
 
     def gap(m):
         a = m.act(zl, zf, fm, deterministic=True)
