@@ -173,16 +173,28 @@ class Trainer:
         flown = filter_swarm(env.leader, env.followers, env.follower_mask, phys, env.obstacles, env.obstacle_mask).action
         return unscale_action(flown, env.roles).astype(act.dtype)
 
-    def _behaviour(self, zl: np.ndarray, zf: np.ndarray, fm: np.ndarray) -> np.ndarray:
-        """The normalised actions the run flies and stores: uniform random during stage 1's warm-up, else the
-        policy's sample (its mean with run.explore = false), through the separation filter with run.shield."""
+    def _behaviour(self, zl: np.ndarray, zf: np.ndarray, fm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(flown, learnt): the normalised actions the world steps and those the replay stores. Uniform random during
+        stage 1's warm-up, else the policy's sample (its mean with run.explore = false); with run.shield the world
+        flies them through the separation filter, and the replay keeps the filtered action ("flown") or the policy's
+        own ("proposed", penalised in `_shield_penalty`)."""
         r = self.cfg.run
         if self.curriculum.stage == 1 and self.transitions < r.warmup_transitions:
             act = self.np_rng.uniform(-1, 1, (r.num_envs, 1 + self.max_followers, 2)) * np.concatenate(
                 [np.ones((r.num_envs, 1, 1)), fm[..., None]], axis=1)
         else:
             act = self.learner.act(zl, zf, fm, deterministic=not r.explore)
-        return self._shielded(act) if r.shield else act
+        if not r.shield:
+            return act, act
+        flown = self._shielded(act)
+        return flown, (act if r.shield_replay == "proposed" else flown)
+
+    def _shield_penalty(self, flown: np.ndarray, learnt: np.ndarray, fm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-step reward penalties (leader (E,), followers (E, F)) for the filter's change to the stored action:
+        zero unless run.shield_replay = "proposed" (then coef x the change's Euclidean norm, normalised units)."""
+        r = self.cfg.run
+        change = np.linalg.norm(learnt.astype(np.float64) - flown, axis=-1)  # (E, 1 + F)
+        return r.shield_penalty_leader * change[:, 0], r.shield_penalty_follower * change[:, 1:] * fm
 
     def request_stop(self, *_: object) -> None:
         """SIGTERM/SIGINT handler: finish the current update, checkpoint, exit cleanly."""
@@ -208,11 +220,12 @@ class Trainer:
                     print(f"[train] budget reached ({self.wall_s / 60:.1f} min, {self.updates} updates); checkpointing", flush=True)
                     break
                 zl, zf, fm = self.obs
-                act = self._behaviour(zl, zf, fm)
+                act, learnt = self._behaviour(zl, zf, fm)
                 res = self.env.step(act)
                 info = res.info
-                self.replay.add(cur.stage, {"zl": zl, "zf": zf, "fm": fm, "al": act[:, 0], "af": act[:, 1:],
-                                            "rl": res.reward_leader, "rf": res.reward_followers,
+                pen_l, pen_f = self._shield_penalty(act, learnt, fm)
+                self.replay.add(cur.stage, {"zl": zl, "zf": zf, "fm": fm, "al": learnt[:, 0], "af": learnt[:, 1:],
+                                            "rl": res.reward_leader - pen_l, "rf": res.reward_followers - pen_f,
                                             "nzl": info["final_obs_leader"], "nzf": info["final_obs_followers"], "nfm": fm,
                                             "term": res.terminated.astype(np.float32)})
                 self.transitions += r.num_envs

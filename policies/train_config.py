@@ -49,6 +49,17 @@ class RunConfig:
     # (swarm_bridge.safety) before the world sees it, and the replay stores the action as flown ("shielded"
     # training: episodes are not cut short by collisions the filter would have prevented in flight)
     shield: bool = False
+    # (decision) with run.shield, what the replay learns from: "flown", the action after the filter (the policy
+    # never sees what it proposed, so it can come to rely on the filter), or "proposed", the policy's own action
+    # with the outcome of the flown one and a reward penalty for the change the filter made (Alshiekh et al. 2018,
+    # "Safe reinforcement learning via shielding", post-posed shield with punishment): the policy learns that
+    # actions the filter must correct cost more, and so to keep its distance by itself
+    shield_replay: str = "flown"
+    # with shield_replay = "proposed": raw reward per step of penalty_coef x |proposed - flown| (Euclidean norm in
+    # normalised [-1, 1] action units), per role; the follower's equals its crowding coefficient, so a full
+    # correction (norm ~1) costs what hugging a teammate does, and the leader's likewise its crowding coefficient
+    shield_penalty_leader: float = 5.0
+    shield_penalty_follower: float = 100.0
     # (decision) false: the behaviour policy flies its mean action (no exploration noise), so that with run.shield
     # and sac.bc_coef the replayed actions are the policy's intent as the filter corrected it, not a noisy sample
     # (the mean of tanh-squashed noise is shrunk towards 0: cloning it makes a timid policy)
@@ -73,6 +84,7 @@ class TrainConfig:
 
 CRITIC_TRANSFERS = ("reinit", "keep")
 AFTER_CURRICULUM = ("stop", "continue")
+SHIELD_REPLAYS = ("flown", "proposed")
 _COUNT, _SHARE = Number(1, None, integer=True), Number(0.0, 1.0)
 # The bounds and choices of the training keys, declared once (sim.config_schema); a key not named here takes
 # the plain spec of its default's type (a finite number, an integer >= 0, true / false, a string).
@@ -80,7 +92,9 @@ TRAIN_SCHEMA: dict[tuple[str, str], Spec] = {
     ("run", "num_envs"): _COUNT, ("run", "updates_per_step"): _COUNT, ("run", "threads"): _COUNT,
     ("run", "replay_capacity"): _COUNT, ("sac", "batch_size"): _COUNT, ("curriculum", "window"): _COUNT,
     ("run", "profile"): Choice(PROFILES), ("sac", "profile"): Choice(PROFILES), ("run", "algorithm"): Choice(LEARNED),
-    ("run", "after_curriculum"): Choice(AFTER_CURRICULUM), ("run", "critic_transfer"): Choice(CRITIC_TRANSFERS),
+    ("run", "after_curriculum"): Choice(AFTER_CURRICULUM), ("run", "shield_replay"): Choice(SHIELD_REPLAYS),
+    ("run", "shield_penalty_leader"): Number(0.0, None), ("run", "shield_penalty_follower"): Number(0.0, None),
+    ("run", "critic_transfer"): Choice(CRITIC_TRANSFERS),
     ("sac", "gamma"): _SHARE, ("sac", "tau"): _SHARE, ("curriculum", "sr_threshold"): _SHARE,
     ("curriculum", "fkr_threshold"): _SHARE, ("curriculum", "rho_base"): _SHARE, ("curriculum", "rho_decay"): _SHARE,
     ("curriculum", "rho_min"): _SHARE, ("mlp", "exploration_noise"): _SHARE, ("sac", "bc_coef"): Number(0.0, None),
@@ -142,6 +156,9 @@ def build_train_config(doc: dict, source: str = "<dict>") -> TrainConfig:
                           f"(no curriculum), got {list(cur.worlds)}")
     if run.after_curriculum == "continue" and run.max_updates == 0:
         raise ConfigError(f"{source}: key 'run.after_curriculum': \"continue\" trains to run.max_updates, which is 0 (no cap)")
+    if run.shield_replay == "proposed" and not run.shield:
+        raise ConfigError(f"{source}: key 'run.shield_replay': \"proposed\" learns from the filter's corrections, "
+                          "which needs run.shield = true")
     return TrainConfig(run, sac, cur, source, mlp)
 
 

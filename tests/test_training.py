@@ -314,6 +314,45 @@ def test_shielded_training_flies_and_stores_the_filtered_action(tmp_path):
     assert not np.allclose(got, act)  # it did act
 
 
+def test_proposed_shield_replay_stores_the_policy_action_and_penalises_the_correction(tmp_path):
+    """run.shield_replay = "proposed": the world flies the filtered action, the replay stores the policy's own, and its
+    rewards are the world's less coef x |proposed - flown| per vehicle (so a correction the filter had to make costs
+    the policy); vehicles the filter left alone pay nothing. Checked on the real replay after one real step, with the
+    followers stacked 4 m from the leader so that the filter acts."""
+    from policies.train import Trainer
+
+    cfg = load_train_config(str(ROOT / "configs" / "train" / "acmasac_shield_penalty.toml"))
+    assert cfg.run.shield and cfg.run.shield_replay == "proposed"
+    cfg.run.num_envs, cfg.run.warmup_transitions = 4, 0
+    trainer = Trainer(cfg, tmp_path / "run")
+    env = trainer.env
+    env.followers[:, :, :2] = env.leader[:, None, :2] + np.array([4.0, 0.0])
+    env.followers[:, :, 2:] = env.leader[:, None, 2:]
+    zl, zf, fm = trainer.obs
+    flown, learnt = trainer._behaviour(zl, zf, fm)
+    assert not np.allclose(flown, learnt)  # the filter acted and the replay keeps what the policy proposed
+    assert np.array_equal(flown, trainer._shielded(learnt))
+    pen_l, pen_f = trainer._shield_penalty(flown, learnt, fm)
+    change = np.linalg.norm(learnt.astype(np.float64) - flown, axis=-1)
+    assert np.allclose(pen_l, cfg.run.shield_penalty_leader * change[:, 0])
+    assert np.allclose(pen_f, cfg.run.shield_penalty_follower * change[:, 1:] * fm)
+    assert (pen_f[change[:, 1:] == 0] == 0).all() and pen_f.max() > 0
+    # the default, "flown": what is stored is what flew, and nothing is penalised
+    cfg.run.shield_replay = "flown"
+    flown2, learnt2 = Trainer(cfg, tmp_path / "run2")._behaviour(zl, zf, fm)
+    assert flown2 is learnt2
+    assert not np.any(trainer._shield_penalty(flown2, learnt2, fm)[1])
+
+
+def test_proposed_shield_replay_without_the_shield_is_refused():
+    """A setting that would be accepted and then ignored is an error that names the key."""
+    from policies.train_config import build_train_config
+    with pytest.raises(ConfigError, match="run.shield_replay"):
+        build_train_config({"run": {"shield_replay": "proposed"}}, "t.toml")
+    with pytest.raises(ConfigError, match="run.shield_replay"):
+        build_train_config({"run": {"shield": True, "shield_replay": "both"}}, "t.toml")
+
+
 def test_the_recipe_is_the_dataclass_defaults():
     """configs/train/acmasac.toml states only what differs from the dataclasses: its [run] and [curriculum] are the
     defaults, which hold the recipe's values (docs/world.md, Learner)."""
@@ -348,7 +387,8 @@ def test_explore_false_flies_the_mean_action(tmp_path):
         cfg.run.explore = explore
         trainer = Trainer(cfg, tmp_path / f"run_{explore}")
         zl, zf, fm = trainer.obs
-        a1, a2 = trainer._behaviour(zl, zf, fm), trainer._behaviour(zl, zf, fm)
+        (a1, s1), (a2, _) = trainer._behaviour(zl, zf, fm), trainer._behaviour(zl, zf, fm)
+        assert a1 is s1  # no shield: what flies is what is stored
         if explore:
             assert not np.allclose(a1, a2)
         else:
@@ -356,8 +396,12 @@ def test_explore_false_flies_the_mean_action(tmp_path):
 
 
 def test_the_shielded_recipe_is_the_recipe_with_the_shield():
-    """configs/train/acmasac_shield.toml differs from the recipe in run.shield alone."""
+    """configs/train/acmasac_shield.toml differs from the recipe in run.shield alone, acmasac_shield_penalty.toml in
+    run.shield and run.shield_replay."""
     base = load_train_config(CONFIG).to_dict()
     shielded = load_train_config(str(ROOT / "configs" / "train" / "acmasac_shield.toml")).to_dict()
     diff = {(t, k) for t in ("run", "sac", "curriculum") for k in base[t] if base[t][k] != shielded[t][k]}
     assert diff == {("run", "shield")} and shielded["run"]["shield"] is True
+    penalised = load_train_config(str(ROOT / "configs" / "train" / "acmasac_shield_penalty.toml")).to_dict()
+    diff = {(t, k) for t in ("run", "sac", "curriculum") for k in base[t] if base[t][k] != penalised[t][k]}
+    assert diff == {("run", "shield"), ("run", "shield_replay")} and penalised["run"]["shield_replay"] == "proposed"
