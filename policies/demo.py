@@ -15,11 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from sim.contract import FOLLOWER_LIMITS, LEADER_LIMITS, scale_action, unscale_action, wrap_angle
+from sim.contract import FOLLOWER_LIMITS, LEADER_LIMITS, wrap_angle
 from sim.env import BatchedSwarmEnv
 from sim.metrics import summarize
 from sim.recorder import TrajectoryRecorder
-from swarm_bridge.safety import filter_swarm
+from swarm_bridge.safety import filter_world_normalised
 
 LEADER_CRUISE = 14.0  # m/s, slow enough for followers (up to 30 m/s) to catch up
 HEADING_GAIN = 2.0  # 1/s, turn rate per radian of heading error
@@ -51,9 +51,7 @@ def run_episode(world: str = "world5", seed: int = 0, safety: bool = True, **ove
     while not rec.episodes:
         action = scripted_actions(z_l, z_f)
         if safety:
-            phys = filter_swarm(env.leader, env.followers, env.follower_mask, scale_action(action, env.roles),
-                                env.obstacles, env.obstacle_mask).action
-            action = unscale_action(phys, env.roles)
+            action = filter_world_normalised(env, action)
         res = env.step(action)
         rec.record(res)
         z_l, z_f = res.obs_leader, res.obs_followers

@@ -26,7 +26,7 @@ from sim.metrics import EpisodeCollector
 from sim.policy_runtime import OnnxSwarmPolicy
 from sim.recorder import TrajectoryRecorder
 from sim.config_schema import one_line, refuse
-from swarm_bridge.safety import InterventionStats, SafetyParams, filter_swarm
+from swarm_bridge.safety import InterventionStats, SafetyParams, filter_world
 
 eval_seeds = eval_slot_seeds
 
@@ -139,7 +139,7 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
     for step in range(env.world.episode_steps):
         phys = dropper.act(policy, *obs)
         if stats is not None:
-            filtered = filter_swarm(env.leader, env.followers, env.follower_mask, phys, env.obstacles, env.obstacle_mask, safety)
+            filtered = filter_world(env, phys, safety)
             live = np.concatenate([np.ones((episodes, 1), bool), env.follower_mask], axis=1) & ~done[:, None]
             stats.add(phys, filtered, live)
             phys = filtered.action

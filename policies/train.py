@@ -29,10 +29,9 @@ from policies.methods import build_learner
 from policies.replay import StageReplay
 from policies.train_config import TrainConfig, build_train_config, check_method_keys, load_train_config
 from sim import rng
-from sim.contract import scale_action, unscale_action
 from sim.env import BatchedSwarmEnv
 from sim.worlds import load_world
-from swarm_bridge.safety import filter_swarm
+from swarm_bridge.safety import filter_world_normalised
 
 CHECKPOINT = "checkpoint.pt"
 EPISODE_FIELDS = ("episode", "stage", "world", "updates", "transitions", "success", "fkr", "return", "length", "outcome", "wall_s")
@@ -168,10 +167,7 @@ class Trainer:
     # -- the loop ------------------------------------------------------------------------------
     def _shielded(self, act: np.ndarray) -> np.ndarray:
         """run.shield: the normalised actions after the onboard separation filter, as the vehicles would fly them."""
-        env = self.env
-        phys = scale_action(act, env.roles)
-        flown = filter_swarm(env.leader, env.followers, env.follower_mask, phys, env.obstacles, env.obstacle_mask).action
-        return unscale_action(flown, env.roles).astype(act.dtype)
+        return filter_world_normalised(self.env, act)
 
     def _behaviour(self, zl: np.ndarray, zf: np.ndarray, fm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flown, learnt): the normalised actions the world steps and those the replay stores. Uniform random during

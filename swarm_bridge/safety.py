@@ -41,12 +41,16 @@ over the sample's age), not by proof."""
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 
 from sim.config_schema import Number, Spec
-from sim.contract import COLLISION_RADIUS, DT, FOLLOWER, FOLLOWER_LIMITS, LEADER, LEADER_LIMITS, SENSOR_RANGE, limit_arrays
+from sim.contract import (
+    COLLISION_RADIUS, DT, FOLLOWER, FOLLOWER_LIMITS, LEADER, LEADER_LIMITS, SENSOR_RANGE, limit_arrays, scale_action,
+    unscale_action,
+)
 
 _TOL = 1e-9
 # An unseen teammate may do anything its role allows; we do not know its role, so take the widest.
@@ -228,6 +232,15 @@ def filter_actions(own: np.ndarray, action: np.ndarray, roles: np.ndarray,
     return FilterResult(out, intervened, feasible, n_active)
 
 
+@functools.lru_cache(maxsize=16)
+def _teammates_index(vehicles: int) -> np.ndarray:
+    """(V, V - 1): row i lists every vehicle but i (built once per swarm size; filter_swarm runs every step)."""
+    idx = np.array([[j for j in range(vehicles) if j != i] for i in range(vehicles)], dtype=np.int64)
+    idx = idx.reshape(vehicles, vehicles - 1)
+    idx.flags.writeable = False  # shared between calls
+    return idx
+
+
 def filter_swarm(leader: np.ndarray, followers: np.ndarray, follower_mask: np.ndarray, actions: np.ndarray,
                  obstacles: np.ndarray, obstacle_mask: np.ndarray, params: SafetyParams | None = None) -> FilterResult:
     """Every vehicle of E episodes filters its own action, as each agent does onboard: leader (E, 4),
@@ -239,7 +252,7 @@ def filter_swarm(leader: np.ndarray, followers: np.ndarray, follower_mask: np.nd
     V = 1 + F
     both = np.concatenate([leader[:, None], followers], axis=1)  # (E, V, 4)
     alive = np.concatenate([np.ones((E, 1), bool), np.asarray(follower_mask, bool)], axis=1)
-    others = np.array([[j for j in range(V) if j != i] for i in range(V)], dtype=np.int64).reshape(V, V - 1)
+    others = _teammates_index(V)
     mates = both[:, others]  # (E, V, V - 1, 4)
     mate_ok = alive[:, others] & alive[:, :, None]
     obstacles = np.asarray(obstacles, dtype=np.float64)
@@ -261,6 +274,20 @@ def filter_swarm(leader: np.ndarray, followers: np.ndarray, follower_mask: np.nd
     action = np.where(keep[:, None], res.action, actions.reshape(E * V, 2))
     return FilterResult(action.reshape(E, V, 2), (res.intervened & keep).reshape(E, V), (res.feasible | ~keep).reshape(E, V),
                         np.where(keep, res.neighbours, 0).reshape(E, V))
+
+
+def filter_world(world, actions: np.ndarray, params: SafetyParams | None = None) -> FilterResult:
+    """`filter_swarm` on the state of a batched world (sim.env.BatchedSwarmEnv, or anything with its `leader`,
+    `followers`, `follower_mask`, `obstacles` and `obstacle_mask`): physical actions (E, 1 + F, 2) in."""
+    return filter_swarm(world.leader, world.followers, world.follower_mask, actions, world.obstacles,
+                        world.obstacle_mask, params)
+
+
+def filter_world_normalised(world, actions: np.ndarray, params: SafetyParams | None = None) -> np.ndarray:
+    """The normalised [-1, 1] actions (E, 1 + F, 2) a policy gives, after every vehicle's filter, normalised again
+    and in the input's dtype: what a batched world steps when its vehicles fly the filter (training, demos)."""
+    flown = filter_world(world, scale_action(actions, world.roles), params).action
+    return unscale_action(flown, world.roles).astype(np.asarray(actions).dtype)
 
 
 @dataclass
