@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sim.config_schema import EMULATOR_SCHEMA, cli_type
 from sim.metrics import EpisodeRecord, summarize
 from sim.policy_manifest import ManifestError
 from sim.policy_runtime import OnnxSwarmPolicy
@@ -415,7 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--world", default="world5", help="world name (configs/worlds) or TOML path")
     p.add_argument("--policy", required=True, help="exported policy folder")
     p.add_argument("--episodes", type=int, default=5)
-    p.add_argument("--speed", type=float, default=5.0, help="emulated seconds per wall second")
+    p.add_argument("--speed", type=cli_type(EMULATOR_SCHEMA["speed"]), default=5.0, help="emulated seconds per wall second")
     p.add_argument("--out", default="runs/sitl", help="output folder (summary.json, episodes/*/trajectory.png)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed: the same episodes as swarm-eval --seed")
     p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
@@ -478,9 +479,6 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     if a.episodes < 1:
         print("swarm-sitl: --episodes must be >= 1", file=sys.stderr)
-        return 2
-    if not (math.isfinite(a.speed) and 0.1 <= a.speed <= 100):
-        print(f"swarm-sitl: --speed must be in [0.1, 100], got {a.speed}", file=sys.stderr)
         return 2
     opts = SitlOptions(world=a.world, policy=a.policy, episodes=a.episodes, speed=a.speed, out=Path(a.out), seed=a.seed,
                        flavour=a.flavour, setpoint=a.setpoint, telemetry_hz=a.telemetry_hz,
