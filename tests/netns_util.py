@@ -3,6 +3,7 @@ run left behind (namespaces, veth ends in this namespace, processes)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -10,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Iterator
 
 import pytest
 
@@ -39,6 +41,30 @@ def sitl_cmd(out: Path, net_toml: str | None, steps: int, speed: float = 5.0, ep
 
 def start(cmd: list[str]) -> subprocess.Popen:
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+
+
+@contextlib.contextmanager
+def running(cmd: list[str]) -> Iterator[subprocess.Popen]:
+    """swarm-sitl started with `cmd`; killed on the way out if the test left it running (a failed assertion)."""
+    proc = start(cmd)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def wait_end(proc: subprocess.Popen, seen: set[int]) -> str:
+    """Wait for the run to end, adding every process it starts meanwhile to `seen` (for the leftovers check);
+    returns its output."""
+    while proc.poll() is None:
+        seen |= descendants(proc.pid)
+        try:
+            proc.wait(0.5)
+        except subprocess.TimeoutExpired:
+            pass
+    return proc.stdout.read()
 
 
 descendants = children_of  # every process below pid, from /proc (the launcher tests' helper)

@@ -12,7 +12,7 @@ import sys
 import tomllib
 
 import pytest
-from netns_util import ROOT, descendants, needs_netns, sitl_cmd, start, truth_steps, wait_clean, wait_for
+from netns_util import ROOT, descendants, needs_netns, running, sitl_cmd, truth_steps, wait_clean, wait_for
 
 from swarm_bridge.netns import PREFIX, our_namespaces
 from swarm_bridge.netsitl import NetConfig, NetConfigError
@@ -33,8 +33,7 @@ LAYOUTS = {"sigint": "", "sigterm": "[net]\nrouters = \"host\"\nagent_mode = \"p
 def test_nothing_left_after_a_signal_mid_flight(tmp_path, sig):
     out = tmp_path / "run"
     layout = LAYOUTS[{signal.SIGINT: "sigint", signal.SIGTERM: "sigterm", signal.SIGKILL: "crash"}[sig]]
-    proc = start(sitl_cmd(out, layout + "[net.link]\nloss = 0.1\ndelay_ms = 20.0\n", steps=3000))
-    try:
+    with running(sitl_cmd(out, layout + "[net.link]\nloss = 0.1\ndelay_ms = 20.0\n", steps=3000)) as proc:
         topo = wait_for(lambda: (out / "netns.json").exists() and json.loads((out / "netns.json").read_text()),
                         60, "the topology", proc)
         wait_for(lambda: truth_steps(out) >= 5 and _all_flying(out), 120, "the flight", proc)
@@ -44,10 +43,6 @@ def test_nothing_left_after_a_signal_mid_flight(tmp_path, sig):
         assert len([n for n in our_namespaces() if n.startswith(f"{PREFIX}{topo['run_id']}-")]) == 6
         proc.send_signal(sig)
         proc.wait(60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     if sig != signal.SIGKILL:
         assert proc.returncode == 130, proc.stdout.read()[-2000:]
     left = wait_clean(int(topo["run_id"]), seen, timeout_s=30 if sig == signal.SIGKILL else 10)

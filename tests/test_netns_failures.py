@@ -9,9 +9,8 @@ reconnect on their own."""
 
 from __future__ import annotations
 
-import subprocess
 
-from netns_util import descendants, needs_netns, sitl_cmd, start, summary, wait_clean, wait_for
+from netns_util import needs_netns, running, sitl_cmd, summary, wait_clean, wait_end, wait_for
 
 LINK = "[net.link]\nloss = 0.05\ndelay_ms = 20.0\n"
 
@@ -19,21 +18,10 @@ LINK = "[net.link]\nloss = 0.05\ndelay_ms = 20.0\n"
 def fly(tmp_path, fault: str, steps: int) -> tuple[dict, dict]:
     """One episode with the fault; returns (the episode's record, the summary), after checking nothing is left."""
     out = tmp_path / "run"
-    proc = start(sitl_cmd(out, LINK + fault, steps))
     seen: set[int] = set()
-    try:
+    with running(sitl_cmd(out, LINK + fault, steps)) as proc:
         wait_for(lambda: (out / "netns.json").exists(), 60, "the topology", proc)
-        while proc.poll() is None:  # every process the run starts, for the leftovers check
-            seen |= descendants(proc.pid)
-            try:
-                proc.wait(0.5)
-            except subprocess.TimeoutExpired:
-                pass
-        text = proc.stdout.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        text = wait_end(proc, seen)
     assert proc.returncode == 0, text[-3000:]
     doc = summary(out)
     assert not doc["errors"], doc["errors"]  # an agent or the emulator that died would be an episode error

@@ -12,7 +12,7 @@ import socket
 import subprocess
 from pathlib import Path
 
-from netns_util import descendants, needs_netns, sitl_cmd, start, summary, truth_steps, wait_clean, wait_for
+from netns_util import descendants, needs_netns, running, sitl_cmd, summary, truth_steps, wait_clean, wait_for
 
 from swarm_bridge.netns import in_netns
 
@@ -55,9 +55,8 @@ def _netns_inode(path: str) -> int:
 @needs_netns
 def test_three_vehicles_across_namespaces_through_a_lossy_delayed_router(tmp_path):
     out = tmp_path / "run"
-    proc = start(sitl_cmd(out, NET, STEPS))
     seen: set[int] = set()
-    try:
+    with running(sitl_cmd(out, NET, STEPS)) as proc:
         topo = wait_for(lambda: (out / "netns.json").exists() and json.loads((out / "netns.json").read_text()),
                         60, "the topology", proc)
         hosts = topo["hosts"]
@@ -103,10 +102,6 @@ def test_three_vehicles_across_namespaces_through_a_lossy_delayed_router(tmp_pat
         assert not reached, "v1 has a route to v2's host"
 
         text, _ = proc.communicate(timeout=180)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
     assert proc.returncode == 0, text[-3000:]
     doc = summary(out)
     rec = doc["records"][0]
