@@ -27,7 +27,8 @@ UPDATE_METRICS = ("loss_q_leader", "loss_q_follower", "loss_pi_leader", "loss_pi
 
 @dataclass
 class SACConfig:
-    """Every learner hyperparameter in one place (the AC-MASAC paper's appendix; reward scales are ours)."""
+    """Every learner hyperparameter in one place, its defaults the recipe (configs/train/acmasac.toml): the AC-MASAC
+    paper's appendix where it gives a value, ours (marked) where it does not or where we measured better."""
 
     profile: str = "paper"
     gamma: float = 0.99
@@ -37,11 +38,14 @@ class SACConfig:
     lr_alpha: float = 3e-4
     batch_size: int = 256
     target_entropy: float = -0.1
-    init_alpha: float = 0.2
-    reward_scale_leader: float = 0.01  # raw rewards reach +-1000; scaled inside the learner only
-    reward_scale_follower: float = 0.002
+    init_alpha: float = 0.05  # (decision) a small start: the scaled rewards below are small against 0.2's entropy bonus
+    # (decision) raw rewards reach +-1000; scaled inside the learner only, so the goal bonus becomes +100
+    reward_scale_leader: float = 0.1
+    reward_scale_follower: float = 0.01
     grad_clip: float = 10.0
-    bf16: bool = False  # bf16 autocast for the forward passes (measured in benchmarks/learner_throughput.py)
+    # bf16 autocast for the forward passes. Off in the recipe: it is only faster on CPUs with bf16 units (AVX512-BF16,
+    # AMX); on one without, benchmarks/learner_throughput.py measured 0.31 updates/s against fp32's 4.2 (13x slower)
+    bf16: bool = False
     # (decision, beyond the paper) > 0: each actor's loss adds bc_coef times the squared distance of its mean
     # action to the replayed one, a behaviour-cloning anchor as in TD3+BC (Fujimoto and Gu, NeurIPS 2021) but in
     # units of the scaled Q (no division by the batch's |Q|: a fresh critic's Q is near 0 and would blow the SAC

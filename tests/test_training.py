@@ -354,11 +354,12 @@ def test_proposed_shield_replay_without_the_shield_is_refused():
 
 
 def test_the_recipe_is_the_dataclass_defaults():
-    """configs/train/acmasac.toml states only what differs from the dataclasses: its [run] and [curriculum] are the
-    defaults, which hold the recipe's values (docs/world.md, Learner)."""
+    """configs/train/acmasac.toml states only what differs from the dataclasses: its [run], [sac] and [curriculum] are
+    the defaults, which hold the recipe's values (docs/world.md, Learner)."""
     import dataclasses
     import tomllib
 
+    from policies.acmasac import SACConfig
     from policies.curriculum import CurriculumConfig
     from policies.train_config import RunConfig
 
@@ -369,11 +370,12 @@ def test_the_recipe_is_the_dataclass_defaults():
     assert (r.num_envs, r.threads, r.critic_transfer, r.snapshot_every_s, r.max_minutes) == (16, 1, "keep", 60.0, 105.0)
     assert c.worlds == ("world1", "world2", "world3", "world4_meanmatch", "world5_meanmatch")
     assert c.max_episodes_per_stage == (1500, 800, 800, 800, 100000)
-    assert (cfg.sac.init_alpha, cfg.sac.reward_scale_leader, cfg.sac.reward_scale_follower, cfg.sac.bf16) == (0.05, 0.1, 0.01, True)
+    assert (cfg.sac.init_alpha, cfg.sac.reward_scale_leader, cfg.sac.reward_scale_follower, cfg.sac.bf16) == (0.05, 0.1, 0.01, False)
     doc = tomllib.loads(Path(CONFIG).read_text())
     restated = {t: [k for k, v in doc[t].items() if getattr(cfg_default, k) == v]
-                for t, cfg_default in (("run", RunConfig()), ("curriculum", CurriculumConfig()))}
-    assert restated == {"run": [], "curriculum": []}
+                for t, cfg_default in (("run", RunConfig()), ("sac", SACConfig()), ("curriculum", CurriculumConfig()))}
+    assert restated == {"run": [], "sac": [], "curriculum": []}
+    assert dataclasses.asdict(cfg.sac) == dataclasses.asdict(SACConfig(profile=cfg.run.profile))  # sac.profile follows run
 
 
 def test_explore_false_flies_the_mean_action(tmp_path):
