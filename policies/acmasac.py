@@ -25,6 +25,18 @@ UPDATE_METRICS = ("loss_q_leader", "loss_q_follower", "loss_pi_leader", "loss_pi
                   "alpha_follower", "q_leader", "entropy_leader")
 
 
+def temperature_step(log_alpha: nn.Parameter, opt: torch.optim.Optimizer, lp_l: torch.Tensor, lp_f: torch.Tensor,
+                     fmf: torch.Tensor, n_valid: torch.Tensor, target_entropy: float) -> None:
+    """One step of the SAC temperatures, [leader, follower], towards the target entropy: the leader's from its batch
+    log-probabilities lp_l (B,), the followers' from lp_f (B, F) over the valid slots (mask fmf, count n_valid)."""
+    ent_l = (lp_l.detach() + target_entropy).mean()
+    ent_f = ((lp_f.detach() + target_entropy) * fmf).sum() / n_valid
+    loss_alpha = -(log_alpha[0] * ent_l + log_alpha[1] * ent_f)
+    opt.zero_grad(set_to_none=True)
+    loss_alpha.backward()
+    opt.step()
+
+
 @dataclass
 class SACConfig:
     """Every learner hyperparameter in one place, its defaults the recipe (configs/train/acmasac.toml): the AC-MASAC
@@ -139,13 +151,7 @@ class ACMASAC(nn.Module):
         nn.utils.clip_grad_norm_(list(self.leader.parameters()) + list(self.follower.parameters()), c.grad_clip, foreach=True)
         self.opt_actor.step()
 
-        # Temperatures, one per role, towards the target entropy.
-        ent_l = (lp_l.detach() + c.target_entropy).mean()
-        ent_f = ((lp_f.detach() + c.target_entropy) * fmf).sum() / n_valid
-        loss_alpha = -(self.log_alpha[0] * ent_l + self.log_alpha[1] * ent_f)
-        self.opt_alpha.zero_grad(set_to_none=True)
-        loss_alpha.backward()
-        self.opt_alpha.step()
+        temperature_step(self.log_alpha, self.opt_alpha, lp_l, lp_f, fmf, n_valid, c.target_entropy)
 
         self._soft_update_target()
         out = torch.stack([loss_q_l, loss_q_f, loss_pi_l, loss_pi_f, alpha[0], alpha[1], q_l_mean, -lp_l.mean()]).detach()

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policies.acmasac import SACConfig
+from policies.acmasac import UPDATE_METRICS, SACConfig, temperature_step
 from policies.features import follower_feature_dim, follower_features, leader_feature_dim, leader_features
 from policies.networks import LOG_STD_MAX, LOG_STD_MIN, squashed_sample
 
@@ -315,17 +315,11 @@ class MASAC(_MLPLearner):
         loss_pi_f = ((alpha[1] * lp_f - qf_new.min(0).values) * fmf).sum() / n_valid
         self._actor_step(loss_pi_l + loss_pi_f)
 
-        ent_l = (lp_l.detach() + c.target_entropy).mean()
-        ent_f = ((lp_f.detach() + c.target_entropy) * fmf).sum() / n_valid
-        loss_alpha = -(self.log_alpha[0] * ent_l + self.log_alpha[1] * ent_f)
-        self.opt_alpha.zero_grad(set_to_none=True)
-        loss_alpha.backward()
-        self.opt_alpha.step()
+        temperature_step(self.log_alpha, self.opt_alpha, lp_l, lp_f, fmf, n_valid, c.target_entropy)
 
         self._soft_update([self.critic_target], [self.critic])
         out = torch.stack([loss_q_l, loss_q_f, loss_pi_l, loss_pi_f, alpha[0], alpha[1], q_l.mean(), -lp_l.mean()]).detach()
-        return dict(zip(("loss_q_leader", "loss_q_follower", "loss_pi_leader", "loss_pi_follower", "alpha_leader",
-                         "alpha_follower", "q_leader", "entropy_leader"), out.tolist()))
+        return dict(zip(UPDATE_METRICS, out.tolist()))
 
     def full_state(self) -> dict:
         return super().full_state() | {"log_alpha": self.log_alpha.detach().clone()}
