@@ -15,7 +15,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
-from sim.emulator.signing import load_key  # (one key-file format for the emulator and the agent)
+from sim.signing_keys import load_key  # (one key-file format for the emulator and the agent)
 from swarm_bridge.boot import BootMonitor
 from swarm_bridge.mavlink_dialect import mavlink, mavutil
 from swarm_bridge.modes import AutopilotFamily

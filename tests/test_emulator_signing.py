@@ -14,7 +14,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
 from sim.emulator import Emulator  # noqa: E402
-from sim.emulator.signing import load_key  # noqa: E402
+from sim.signing_keys import load_key  # noqa: E402
 
 KEY_HEX = hashlib.sha256(b"swarm-bridge test key").hexdigest()
 

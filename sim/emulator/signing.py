@@ -1,13 +1,15 @@
-"""MAVLink 2 signing per vehicle: key files and the allow-unsigned policy (MAVSDK cannot sign, so it is explicit).
+"""MAVLink 2 signing per vehicle: each vehicle's key file and the allow-unsigned policy (MAVSDK cannot sign, so it is
+explicit). The key-file format itself is sim.signing_keys, shared with the onboard link.
 
 A badly signed frame is always rejected; an unsigned one only when the policy does not allow it."""
 
 from __future__ import annotations
 
-import hashlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+from sim.signing_keys import load_key
 
 SIGNING_EPOCH = 1_420_070_400  # 2015-01-01 UTC, the MAVLink signing timestamp origin
 
@@ -15,23 +17,6 @@ SIGNING_EPOCH = 1_420_070_400  # 2015-01-01 UTC, the MAVLink signing timestamp o
 def signing_timestamp(now: float | None = None) -> int:
     """The MAVLink signing timestamp (10 us units since 2015-01-01) of a wall-clock time."""
     return int(((time.time() if now is None else now) - SIGNING_EPOCH) * 100_000)
-
-
-def load_key(path: str | Path) -> bytes:
-    """A 32-byte secret key from a file: 32 raw bytes, 64 hex digits, or a passphrase (SHA-256 of it, as MAVProxy)."""
-    data = Path(path).read_bytes()
-    if len(data) == 32:
-        return data
-    text = data.decode("utf-8", errors="strict").strip()
-    if not text:
-        raise ValueError(f"{path}: empty signing key file")
-    try:
-        raw = bytes.fromhex(text)
-        if len(raw) == 32:
-            return raw
-    except ValueError:
-        pass
-    return hashlib.sha256(text.encode()).digest()
 
 
 def key_for(spec: str | Path, sysid: int) -> bytes:
