@@ -66,7 +66,7 @@ def sitl_condition(a, loss: float, delay: float, out: Path, done_before: int, to
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(f"[net]\nseed = {a.seed}\n[net.link]\nloss = {loss!r}\ndelay_ms = {delay!r}\n")
         cfg = f.name
-    cmd = [sys.executable, "-m", "swarm_bridge.launcher", "--hosts", "netns", "--net-config", cfg, "--world", WORLD,
+    cmd = [sys.executable, "-m", "swarm_bridge.sitl.launcher", "--hosts", "netns", "--net-config", cfg, "--world", WORLD,
            "--policy", a.policy, "--episodes", str(a.episodes), "--seed", str(a.seed), "--speed", str(a.speed),
            "--out", str(out), "--no-plots", "--safety", "on"]
     tc = time.monotonic()

@@ -72,7 +72,7 @@ def reusable(out: Path, policy: str, world: str, episodes: int, seed: int, safet
 
 def sitl_condition(policy: str, world: str, episodes: int, seed: int, speed: float, safety: bool, flags: list[str],
                    out: Path) -> dict:
-    cmd = [sys.executable, "-m", "swarm_bridge.launcher", "--world", world, "--policy", policy, "--episodes",
+    cmd = [sys.executable, "-m", "swarm_bridge.sitl.launcher", "--world", world, "--policy", policy, "--episodes",
            str(episodes), "--seed", str(seed), "--speed", str(speed), "--out", str(out), "--no-plots", "--quiet",
            "--safety", "on" if safety else "off", *flags]
     r = subprocess.run(cmd, capture_output=True, text=True)

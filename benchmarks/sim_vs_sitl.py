@@ -33,7 +33,7 @@ def sim_side(policy_dir: str, world: str, episodes: int, seed: int, safety: bool
 
 
 def sitl_side(policy_dir: str, world: str, episodes: int, seed: int, speed: float, out: Path, safety: bool) -> dict:
-    cmd = [sys.executable, "-m", "swarm_bridge.launcher", "--world", world, "--policy", policy_dir, "--episodes",
+    cmd = [sys.executable, "-m", "swarm_bridge.sitl.launcher", "--world", world, "--policy", policy_dir, "--episodes",
            str(episodes), "--seed", str(seed), "--speed", str(speed), "--out", str(out), "--no-plots",
            "--safety", "on" if safety else "off"]
     r = subprocess.run(cmd, capture_output=True, text=True)

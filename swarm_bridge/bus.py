@@ -8,7 +8,8 @@ sample's arrival: that clock runs at the emulator's speed, so bounds mean the sa
 needs no clock shared between vehicles (each flight controller boots at its own time).
 
 The Zenoh session comes from a JSON5 config file when one is given (endpoints, TLS / mutual TLS, access control:
-see docs/security.md), else from the built-in peer setup; endpoints given as flags override the file's."""
+see docs/security.md), else from the built-in peer setup; endpoints given as flags override the file's. A ground
+station's side (mission out, statuses in) uses the same keys, session setup and drop counters."""
 
 from __future__ import annotations
 
@@ -24,8 +25,7 @@ import zenoh
 
 from sim.contract import LEADER
 from swarm_bridge.auth import AuthError, BusAuth, Verifier
-from swarm_bridge.payload import (Mission, ObsSample, PayloadError, decode_mission, decode_obs, decode_status,
-                                  encode_mission, encode_obs, encode_status)
+from swarm_bridge.payload import Mission, ObsSample, PayloadError, decode_mission, decode_obs, encode_obs, encode_status
 
 log = logging.getLogger("swarm_bridge.bus")
 SEQ_RESTART_WINDOW = 1000  # a seq this far below the last one is a restarted sender, not a late duplicate
@@ -81,7 +81,8 @@ def mission_key(swarm: str) -> str:
     return f"swarm/{swarm}/mission"
 
 
-def _uav_id_of(key: str) -> int | None:
+def uav_id_of(key: str) -> int | None:
+    """The vehicle id in a swarm/<swarm>/uav/<id>/... key; None for any other key."""
     parts = key.split("/")
     try:
         return int(parts[3]) if len(parts) == 5 and parts[2] == "uav" else None
@@ -189,7 +190,7 @@ class Bus:
 
     def _on_obs(self, sample: zenoh.Sample) -> None:
         key = str(sample.key_expr)
-        sender = _uav_id_of(key)
+        sender = uav_id_of(key)
         if sender == self.uav_id:
             return
         try:
@@ -249,72 +250,3 @@ class Bus:
     def counters(self) -> dict:
         return self._counts.snapshot()
 
-
-class GroundStation:
-    """The launcher's (or a ground station's) side: publishes the mission, hears every agent's status.
-
-    One session can serve successive swarms (`use_swarm`), so a launcher keeps its hub endpoint for a whole run.
-    With `auth` (the ground station's own key) missions are signed and statuses verified against the roster."""
-
-    def __init__(self, swarm: str, listen: Iterable[str] = (), connect: Iterable[str] = (), multicast: bool = False,
-                 auth: BusAuth | None = None, config_file: str | Path | None = None):
-        self.session = open_session(zenoh_config(listen, connect, multicast, config_file=config_file), "ground station")
-        self.status: dict[int, dict] = {}
-        self._counts = DropCounter()
-        self._pub = self._sub = None
-        self.auth: BusAuth | None = None
-        self.verifier: Verifier | None = None
-        self.use_swarm(swarm, auth)
-
-    @property
-    def dropped(self) -> Counter[str]:
-        return self._counts.dropped
-
-    def use_swarm(self, swarm: str, auth: BusAuth | None = None) -> None:
-        """Talk to swarm `swarm` from now on, with `auth` (None: keep the current one); statuses heard so far are
-        forgotten."""
-        if self._sub is not None:
-            self._sub.undeclare()
-            self._pub.undeclare()
-        self.swarm = swarm
-        self.status = {}
-        if auth is not None or self.auth is None:
-            self.auth = auth
-        self.verifier = self.auth.verifier() if self.auth is not None else None
-        self._pub = self.session.declare_publisher(mission_key(swarm))
-        self._sub = self.session.declare_subscriber(status_key(swarm, "*"), self._on_status)
-
-    def _on_status(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        uid = _uav_id_of(key)
-        try:
-            data = sample.payload.to_bytes()
-            if self.verifier is not None:
-                _, data = self.verifier.open(key, data, "status", uid)
-            d = decode_status(bytes(data))
-        except (PayloadError, AuthError) as exc:
-            self._counts.drop(exc.reason)
-            return
-        if uid is not None:
-            self.status[uid] = d
-            self._counts.accept()
-
-    def publish(self, mission: Mission) -> None:
-        data = encode_mission(mission)
-        if self.auth is not None:
-            data = self.auth.signer.seal(mission_key(self.swarm), data)
-        self._pub.put(data)
-
-    def put_raw(self, key: str, data: bytes) -> None:
-        """Publish arbitrary bytes (tests use it to inject malformed or forged payloads)."""
-        self.session.put(key, data)
-
-    def counters(self) -> dict:
-        return self._counts.snapshot()
-
-    def close(self) -> None:
-        if self.session is not None:
-            self._sub.undeclare()
-            self._pub.undeclare()
-            self.session.close()
-            self.session = None

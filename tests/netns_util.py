@@ -15,7 +15,7 @@ from typing import Iterator
 
 import pytest
 
-from swarm_bridge.netns import PREFIX, our_namespaces
+from swarm_bridge.sitl.netns import PREFIX, our_namespaces
 from test_launcher import alive, children_of
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,7 +29,7 @@ needs_netns = pytest.mark.skipif(
 
 def sitl_cmd(out: Path, net_toml: str | None, steps: int, speed: float = 5.0, episodes: int = 1,
              world: Path | str = WORLD, extra: tuple[str, ...] = ()) -> list[str]:
-    cmd = [sys.executable, "-m", "swarm_bridge.launcher", "--hosts", "netns", "--world", str(world), "--policy",
+    cmd = [sys.executable, "-m", "swarm_bridge.sitl.launcher", "--hosts", "netns", "--world", str(world), "--policy",
            str(SHIPPED), "--episodes", str(episodes), "--episode-steps", str(steps), "--speed", str(speed),
            "--out", str(out), "--no-plots", *extra]
     if net_toml is not None:
@@ -104,7 +104,7 @@ def leftovers(run_id: int, seen_pids: set[int]) -> dict[str, list]:
     ours = [ln.split(":")[1].strip() for ln in links.splitlines() if ln.split(":")[1].strip().startswith("sb-")]
     procs = sorted(p for p in seen_pids if alive(p))
     procs += [int(d.name) for d in Path("/proc").iterdir() if d.name.isdigit()
-              and f"swarm_bridge.netns reap --run-id {run_id} " in cmdline(int(d.name))]
+              and f"swarm_bridge.sitl.netns reap --run-id {run_id} " in cmdline(int(d.name))]
     return {"namespaces": names, "links": ours, "processes": procs}
 
 

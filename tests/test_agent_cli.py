@@ -1,18 +1,29 @@
 """swarm-agent / swarm-sitl start-up: clear errors for bad input (no key directory, a key directory that does not
-fit, a bad Zenoh config), and the onboard package's import boundary (never torch, never `policies`)."""
+fit, a bad Zenoh config), and the onboard package's import boundaries (never torch, never `policies`, never its
+SITL harness `swarm_bridge.sitl`)."""
 
 from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
+ONBOARD = sorted(p.stem for p in (Path(__file__).resolve().parents[1] / "swarm_bridge").glob("*.py") if p.stem != "__init__")
 AGENT = [sys.executable, "-m", "swarm_bridge.cli"]
 
 
 def test_swarm_bridge_imports_neither_torch_nor_policies():
-    code = ("import sys, swarm_bridge.cli, swarm_bridge.launcher, swarm_bridge.agent, swarm_bridge.truthlog; "
+    code = ("import sys, swarm_bridge.cli, swarm_bridge.sitl.launcher, swarm_bridge.agent, swarm_bridge.sitl.truthlog; "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'policies')]; print(bad); sys.exit(bool(bad))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_what_flies_imports_nothing_of_the_sitl_harness():
+    code = (f"import sys; [__import__('swarm_bridge.' + m) for m in {ONBOARD!r}]; "
+            "bad = [m for m in sys.modules if m.startswith('swarm_bridge.sitl')]; print(bad); sys.exit(bool(bad))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert "agent" in ONBOARD and "launcher" not in ONBOARD
     assert r.returncode == 0, r.stdout + r.stderr
 
 
@@ -30,7 +41,7 @@ def test_agent_refuses_bad_inputs_clearly(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "key 'tracking_tau': expected a number in [0.0, 5.0] s, got -0.2" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "swarm_bridge.launcher", "--world", "nowhere", "--policy",
+    r = subprocess.run([sys.executable, "-m", "swarm_bridge.sitl.launcher", "--world", "nowhere", "--policy",
                         "tests/data/policy_smoke"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "nowhere" in r.stderr
 

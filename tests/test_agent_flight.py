@@ -16,9 +16,10 @@ import pytest
 from sim.emulator import Emulator
 from swarm_bridge.agent import Agent, AgentConfig, State
 from swarm_bridge.auth import BusAuth
-from swarm_bridge.bus import GroundStation, obs_key
+from swarm_bridge.bus import obs_key
 from swarm_bridge.keys import GROUND_ID, make_key_dir
 from swarm_bridge.payload import HEADER, MAGIC, Mission
+from swarm_bridge.sitl.ground_station import GroundStation
 
 POLICY = Path(__file__).parent / "data" / "policy_smoke"
 SPEED = 5.0  # emulated seconds per wall second: takeoff to 3 m and a few seconds of flight in a couple of seconds

@@ -11,9 +11,10 @@ import time
 import numpy as np
 import pytest
 
-from swarm_bridge.bus import Bus, GroundStation, obs_key
+from swarm_bridge.bus import Bus, obs_key
 from swarm_bridge.payload import (HEADER, Mission, ObsSample, PayloadError, decode_mission, decode_obs,
                                   decode_status, encode_mission, encode_obs, encode_status)
+from swarm_bridge.sitl.ground_station import GroundStation
 
 
 def free_tcp_port() -> int:

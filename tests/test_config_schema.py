@@ -35,7 +35,7 @@ def test_check_table_names_unknown_keys_with_their_table():
 
 def test_the_emulator_flag_and_config_share_one_range():
     spec = EMULATOR_SCHEMA["speed"]
-    assert (spec.lo, spec.hi) == (0.1, 100.0)  # swarm-sitl's --speed range (swarm_bridge.launcher) is the same
+    assert (spec.lo, spec.hi) == (0.1, 100.0)  # swarm-sitl's --speed range (swarm_bridge.sitl.launcher) is the same
     with pytest.raises(argparse.ArgumentTypeError, match=r"expected a number in \[0.1, 100.0\], got 500.0"):
         cli_type(spec)("500")
     assert build_parser().parse_args(["--speed", "100"]).speed == 100.0

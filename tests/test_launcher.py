@@ -16,8 +16,8 @@ import pytest
 
 POLICY = Path(__file__).parent / "data" / "policy_smoke"
 SHIPPED = Path(__file__).resolve().parents[1] / "policies" / "pretrained" / "acmasac"  # what the README's main job flies
-CMD = [sys.executable, "-m", "swarm_bridge.launcher", "--policy", str(POLICY), "--altitude-base", "5", "--altitude-step", "1"]
-MAIN = [sys.executable, "-m", "swarm_bridge.launcher", "--policy", str(SHIPPED), "--world", "world5"]
+CMD = [sys.executable, "-m", "swarm_bridge.sitl.launcher", "--policy", str(POLICY), "--altitude-base", "5", "--altitude-step", "1"]
+MAIN = [sys.executable, "-m", "swarm_bridge.sitl.launcher", "--policy", str(SHIPPED), "--world", "world5"]
 EVAL_KEYS = {"sr", "sr_ci", "fkr", "fkr_ci", "fkr_per_follower", "smt", "mean_success_length", "episodes", "world"}
 
 

@@ -14,8 +14,8 @@ import tomllib
 import pytest
 from netns_util import ROOT, descendants, needs_netns, running, sitl_cmd, truth_steps, wait_clean, wait_for
 
-from swarm_bridge.netns import PREFIX, our_namespaces
-from swarm_bridge.netsitl import NetConfig, NetConfigError
+from swarm_bridge.sitl.netns import PREFIX, our_namespaces
+from swarm_bridge.sitl.netsitl import NetConfig, NetConfigError
 
 
 def _all_flying(out) -> bool:
@@ -78,7 +78,7 @@ def test_swarm_sitl_refuses_a_bad_net_config_in_one_line_before_any_namespace(tm
 
 def test_net_config_without_netns_hosts_is_refused(tmp_path):
     (tmp_path / "n.toml").write_text("[net.link]\nloss = 0.1\n")
-    r = subprocess.run([sys.executable, "-m", "swarm_bridge.launcher", "--policy", "x", "--net-config",
+    r = subprocess.run([sys.executable, "-m", "swarm_bridge.sitl.launcher", "--policy", "x", "--net-config",
                         str(tmp_path / "n.toml")], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 2 and "--net-config needs --hosts netns" in r.stderr, r.stderr
 
@@ -89,7 +89,7 @@ def test_namespaces_of_a_launcher_that_is_gone_are_swept():
     name = f"{PREFIX}{dead}-v1"
     subprocess.run(["ip", "netns", "add", name], check=True)
     try:
-        r = subprocess.run([sys.executable, "-m", "swarm_bridge.netns", "sweep"], capture_output=True, text=True,
+        r = subprocess.run([sys.executable, "-m", "swarm_bridge.sitl.netns", "sweep"], capture_output=True, text=True,
                            cwd=ROOT, timeout=60)
         assert name in r.stdout.split()
         assert name not in our_namespaces()

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from netns_util import descendants, needs_netns, running, sitl_cmd, summary, truth_steps, wait_clean, wait_for
 
-from swarm_bridge.netns import in_netns
+from swarm_bridge.sitl.netns import in_netns
 
 NET = """
 [net]
@@ -66,7 +66,7 @@ def test_three_vehicles_across_namespaces_through_a_lossy_delayed_router(tmp_pat
         seen |= kids
         by_cmd = {pid: Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0") for pid in kids}
         agents = {int(c[c.index(b"--id") + 1]): pid for pid, c in by_cmd.items() if b"swarm_bridge.cli" in c}
-        emulator = next(pid for pid, c in by_cmd.items() if b"swarm_bridge.netemu" in c)
+        emulator = next(pid for pid, c in by_cmd.items() if b"swarm_bridge.sitl.netemu" in c)
         assert sorted(agents) == [1, 2, 3]
 
         # each agent runs in its own vehicle's namespace, none in the launcher's (this test's) namespace

@@ -15,7 +15,7 @@ import time
 
 import pytest
 
-from swarm_bridge.impair import Impairment, ImpairmentError, LinkSpec, Relay, zenoh_class
+from swarm_bridge.sitl.impair import Impairment, ImpairmentError, LinkSpec, Relay, zenoh_class
 
 BEST_EFFORT, RELIABLE = 0x05, 0x25  # a Zenoh FRAME header without / with its R flag
 
@@ -136,7 +136,7 @@ def test_the_relay_process_switches_on_and_off_by_signal(tmp_path):
     port = _free_udp()
     spec = tmp_path / "links.json"
     spec.write_text(json.dumps([LinkSpec("v1", ("127.0.0.1", port), router.getsockname(), Impairment(loss=1.0)).to_json()]))
-    p = subprocess.Popen([sys.executable, "-m", "swarm_bridge.impair", "--spec", str(spec), "--disabled"],
+    p = subprocess.Popen([sys.executable, "-m", "swarm_bridge.sitl.impair", "--spec", str(spec), "--disabled"],
                          stdout=subprocess.PIPE, text=True)
     client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:

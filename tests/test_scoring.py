@@ -14,7 +14,7 @@ from sim.metrics import EpisodeRecord, score_trajectory
 from sim.recorder import TrajectoryRecorder
 from sim.scoring import EpisodeTotals
 from sim.worlds import load_world
-from swarm_bridge.truthlog import TruthLog
+from swarm_bridge.sitl.truthlog import TruthLog
 
 RECORD_FIELDS = [f.name for f in dataclasses.fields(EpisodeRecord) if f.name != "slot"]
 

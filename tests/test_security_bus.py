@@ -18,10 +18,11 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from swarm_bridge.auth import BusAuth, Signer
-from swarm_bridge.bus import Bus, GroundStation, mission_key, obs_key, status_key, zenoh_config
+from swarm_bridge.bus import Bus, mission_key, obs_key, status_key, zenoh_config
 from swarm_bridge.freshness import FUTURE_SLACK_S, REANCHOR_S, Freshness
 from swarm_bridge.keys import GROUND_ID, KeyDirError, load_private_key, load_roster, make_key_dir
 from swarm_bridge.payload import Mission, ObsSample, encode_mission, encode_obs
+from swarm_bridge.sitl.ground_station import GroundStation
 
 D = 9
 

@@ -17,10 +17,11 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from sim.emulator import Emulator
 from swarm_bridge.agent import Agent, AgentConfig, State
 from swarm_bridge.auth import BusAuth, Signer
-from swarm_bridge.bus import GroundStation, mission_key, zenoh_config
+from swarm_bridge.bus import mission_key, zenoh_config
 from swarm_bridge.keys import GROUND_ID, make_key_dir
-from swarm_bridge.launcher import waiting_for
 from swarm_bridge.payload import Mission, encode_mission
+from swarm_bridge.sitl.ground_station import GroundStation
+from swarm_bridge.sitl.launcher import waiting_for
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "tests" / "data" / "policy_smoke"

@@ -20,8 +20,8 @@ from pymavlink.dialects.v20 import all as mavlink  # noqa: E402
 
 from sim.emulator import Emulator  # noqa: E402
 from swarm_bridge.agent import Agent, AgentConfig, State  # noqa: E402
-from swarm_bridge.bus import GroundStation  # noqa: E402
 from swarm_bridge.payload import Mission  # noqa: E402
+from swarm_bridge.sitl.ground_station import GroundStation  # noqa: E402
 from swarm_bridge.transport import _signing_timestamp  # noqa: E402
 
 from pathlib import Path  # noqa: E402

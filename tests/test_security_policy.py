@@ -83,7 +83,7 @@ def test_swarm_agent_eval_and_sitl_refuse_a_tampered_folder(tmp_path):
                             "udpout:127.0.0.1:9", "--policy", str(folder), "--swarm-size", "9", "--insecure-bus"],
                            capture_output=True, text=True, timeout=60)
     assert agent.returncode == 2 and expect in agent.stderr and "Traceback" not in agent.stderr, agent.stderr
-    sitl = subprocess.run([sys.executable, "-m", "swarm_bridge.launcher", "--world", "world5", "--policy", str(folder),
+    sitl = subprocess.run([sys.executable, "-m", "swarm_bridge.sitl.launcher", "--world", "world5", "--policy", str(folder),
                            "--episodes", "1", "--out", str(tmp_path / "sitl")], capture_output=True, text=True, timeout=60)
     assert sitl.returncode == 2 and expect in sitl.stderr and "Traceback" not in sitl.stderr, sitl.stderr
     ev = subprocess.run([sys.executable, "-m", "policies.evaluate", "--policy", str(folder), "--world", "world5",

@@ -29,7 +29,7 @@ SHIPPED = ROOT / "policies" / "pretrained" / "acmasac"
 STEPS = 150  # 15 s of episode
 # Two flights of one SITL episode differ by timing alone (a setpoint a physics tick later here or there): at speed 2,
 # in separate processes, that stays around a metre over 15 s on this episode; faster, a loaded machine shows it more.
-CMD = [sys.executable, "-m", "swarm_bridge.launcher", "--world", "world1", "--policy", str(SHIPPED), "--episodes", "1",
+CMD = [sys.executable, "-m", "swarm_bridge.sitl.launcher", "--world", "world1", "--policy", str(SHIPPED), "--episodes", "1",
        "--episode-steps", str(STEPS), "--speed", "2", "--seed", "0", "--no-plots", "--leader-lost-s", "5", "--stale-s", "2"]
 
 

@@ -22,9 +22,10 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from swarm_bridge.auth import BusAuth
-from swarm_bridge.bus import Bus, GroundStation, status_key, zenoh_config
+from swarm_bridge.bus import Bus, status_key, zenoh_config
 from swarm_bridge.keys import GROUND_ID, make_key_dir
 from swarm_bridge.payload import Mission
+from swarm_bridge.sitl.ground_station import GroundStation
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICY = ROOT / "tests" / "data" / "policy_smoke"
@@ -98,7 +99,7 @@ def test_swarm_sitl_flies_a_mission_over_mutual_tls(tmp_path):
     pki = Pki(tmp_path / "pki")
     cfg = pki.config("swarm", tmp_path / "zenoh-tls.json5")
     out = tmp_path / "sitl"
-    r = subprocess.run([sys.executable, "-m", "swarm_bridge.launcher", "--world", "world1", "--policy", str(POLICY),
+    r = subprocess.run([sys.executable, "-m", "swarm_bridge.sitl.launcher", "--world", "world1", "--policy", str(POLICY),
                         "--episodes", "1", "--speed", "10", "--episode-steps", "40", "--altitude-base", "5",
                         "--altitude-step", "1", "--no-plots", "--zenoh-config", str(cfg), "--out", str(out)],
                        capture_output=True, text=True, timeout=240)

@@ -353,7 +353,7 @@ class Emulator:
             })
         return {
             "event": "ready", "flavour": cfg.flavour, "world": self.spawn.world.name, "seed": cfg.seed,
-            # the whole world, scoring options included: the truth log is scored under it (swarm_bridge.truthlog)
+            # the whole world, scoring options included: the truth log is scored under it (swarm_bridge.sitl.truthlog)
             "world_config": self.spawn.world.to_dict(),
             "speed": cfg.speed, "tick_hz": cfg.tick_hz, "telemetry_hz": cfg.telemetry_hz, "host": cfg.host,
             "gcs_port": cfg.gcs_port, "episode_steps": self.episode.episode_steps, "dt": 0.1,

@@ -1,4 +1,4 @@
-"""The emulator across hosts: `python -m swarm_bridge.netemu --netns 1=NS1 --netns 2=NS2 ... -- EMULATOR ARGS`.
+"""The emulator across hosts: `python -m swarm_bridge.sitl.netemu --netns 1=NS1 --netns 2=NS2 ... -- EMULATOR ARGS`.
 
 One emulator process is the world: it integrates every vehicle's physics on one clock and writes the one
 ground-truth log the launcher scores. Each vehicle's flight controller, though, is on its own host: this wrapper
@@ -13,7 +13,7 @@ import sys
 
 from sim.emulator import cli as emulator_cli
 from sim.emulator import transport
-from swarm_bridge.netns import in_netns
+from swarm_bridge.sitl.netns import in_netns
 
 
 def install(netns_of: dict[int, str]) -> None:

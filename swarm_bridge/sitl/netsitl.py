@@ -4,8 +4,8 @@ This module owns the launcher's side of a swarm across hosts (docs/network.md): 
 (`NetConfig`), the Zenoh layout (one router per swarm, or one per host as well; agents as clients or peers, explicit
 endpoints, no scouting), the impairment relay's links, the scheduled failures (`[[net.fault]]`: a host's link cut,
 the router killed and restarted, the ground station's host gone) and the supervision of the router. The topology
-itself is `swarm_bridge.netns`, the relay `swarm_bridge.impair`, the emulator's per-host sockets
-`swarm_bridge.netemu`; the episode loop is the unchanged `SitlRun`, through its hooks.
+itself is `swarm_bridge.sitl.netns`, the relay `swarm_bridge.sitl.impair`, the emulator's per-host sockets
+`swarm_bridge.sitl.netemu`; the episode loop is the unchanged `SitlRun`, through its hooks.
 
 Where each process runs:
 
@@ -33,13 +33,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from swarm_bridge.bus import GroundStation
-from swarm_bridge.impair import Impairment, ImpairmentError, LinkSpec
-from swarm_bridge.launcher import PY, SitlOptions, SitlRun
-from swarm_bridge.netns import (ROUTER_PORT, NetnsError, Topology, check_can_run, in_netns, start_reaper,
-                                stop_reaper, sweep_dead_runs)
-from swarm_bridge.procs import Child, ChildGroup
-from swarm_bridge.truthlog import TruthLog
+from swarm_bridge.sitl.ground_station import GroundStation
+from swarm_bridge.sitl.impair import Impairment, ImpairmentError, LinkSpec
+from swarm_bridge.sitl.launcher import PY, SitlOptions, SitlRun
+from swarm_bridge.sitl.netns import (ROUTER_PORT, NetnsError, Topology, check_can_run, in_netns, start_reaper,
+                                     stop_reaper, sweep_dead_runs)
+from swarm_bridge.sitl.procs import Child, ChildGroup
+from swarm_bridge.sitl.truthlog import TruthLog
 
 FAULT_KINDS = ("cut", "router_restart", "gs_down")
 LINK_KEYS = ("loss", "delay_ms", "jitter_ms", "reorder", "loss_on", "rate_kbit")
@@ -263,14 +263,14 @@ class NetSitlRun(SitlRun):
         if self.net.routers == "host":
             for host in self.topo.hosts:
                 c = self.infra.start(f"router-{host}", self.topo.exec_argv(
-                    host, [PY, "-m", "swarm_bridge.router", "--listen", HOST_ROUTER, "--connect",
+                    host, [PY, "-m", "swarm_bridge.sitl.router", "--listen", HOST_ROUTER, "--connect",
                            self._router_endpoint(host)]), log / f"router-{host}.log", stdout_pipe=True)
                 _wait_ready(c, f"the Zenoh router of host {host}")
         specs = [LinkSpec(host, (h.router_address, ROUTER_PORT), ("127.0.0.1", ROUTER_PORT),
                           self.net.link_of(host).impairment, seed=self.net.seed * 1000 + h.index)
                  for host, h in self.topo.hosts.items()]
         self._path("links.json").write_text(json.dumps([s.to_json() for s in specs]))
-        argv = [PY, "-m", "swarm_bridge.impair", "--spec", str(self._path("links.json")),
+        argv = [PY, "-m", "swarm_bridge.sitl.impair", "--spec", str(self._path("links.json")),
                 "--time-scale", repr(1.0 / self.o.speed), "--stats", str(log / "relay_stats.json")]
         if self.net.impair_from == "mission":
             argv.append("--disabled")
@@ -281,7 +281,7 @@ class NetSitlRun(SitlRun):
 
     def _start_router(self) -> None:
         self.router = self.infra.start("router", self.topo.exec_argv(
-            "r", [PY, "-m", "swarm_bridge.router", "--listen", f"udp/127.0.0.1:{ROUTER_PORT}"]),
+            "r", [PY, "-m", "swarm_bridge.sitl.router", "--listen", f"udp/127.0.0.1:{ROUTER_PORT}"]),
             self.o.out / "net" / f"router{self.router_starts}.log", stdout_pipe=True)
         self.router_starts += 1
         if self.router_starts == 1:
@@ -304,7 +304,7 @@ class NetSitlRun(SitlRun):
 
     def _emulator_argv(self, argv: list[str]) -> list[str]:
         assert argv[1:3] == ["-m", "sim.emulator.cli"]
-        wrap = [PY, "-m", "swarm_bridge.netemu"]
+        wrap = [PY, "-m", "swarm_bridge.sitl.netemu"]
         for i in self.vehicle_ids:
             wrap += ["--netns", f"{i}={self.topo.hosts[f'v{i}'].netns}"]
         return self.topo.exec_argv("w", [*wrap, "--", *argv[3:]])

@@ -270,7 +270,7 @@ def _write_json(path: Path, doc: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m swarm_bridge.impair", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m swarm_bridge.sitl.impair", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--spec", required=True, help="JSON file: a list of links (LinkSpec.to_json)")
     p.add_argument("--time-scale", type=float, default=1.0, help="wall seconds per vehicle second (1 / --speed)")

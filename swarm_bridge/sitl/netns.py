@@ -11,7 +11,7 @@ This module owns the *topology* of a swarm across hosts (docs/network.md):
 - putting the calling *thread* into a namespace (`in_netns`), so one process can own sockets in several of them
   (the emulator's per-vehicle sockets, the launcher's ground-station session);
 - removal: `Topology.destroy()` on every exit path the launcher sees, a reaper process that outlives a killed
-  launcher (`python -m swarm_bridge.netns reap`), and a sweep of namespaces left by launchers that are gone.
+  launcher (`python -m swarm_bridge.sitl.netns reap`), and a sweep of namespaces left by launchers that are gone.
 
 Names carry the launcher's pid (`swsitl<pid>-<host>`), so concurrent runs never collide and a sweep can tell a
 live run's namespaces from a dead one's. Needs root (CAP_SYS_ADMIN and CAP_NET_ADMIN) and iproute2's `ip`.
@@ -249,7 +249,7 @@ def start_reaper(run_id: int) -> subprocess.Popen:
     It is deliberately *not* tied to the launcher's life (no PR_SET_PDEATHSIG, its own session), so a SIGKILL of the
     launcher still leaves someone to clean up. The launcher holds the write end of a pipe; EOF means it is gone."""
     r, w = os.pipe()
-    proc = subprocess.Popen([sys.executable, "-m", "swarm_bridge.netns", "reap", "--run-id", str(run_id),
+    proc = subprocess.Popen([sys.executable, "-m", "swarm_bridge.sitl.netns", "reap", "--run-id", str(run_id),
                              "--fd", str(r)], pass_fds=(r,), stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
     os.close(r)
@@ -287,7 +287,7 @@ def _reap(run_id: int, fd: int) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m swarm_bridge.netns", description="swarm-sitl's namespace helpers")
+    p = argparse.ArgumentParser(prog="python -m swarm_bridge.sitl.netns", description="swarm-sitl's namespace helpers")
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("reap", help="wait for a launcher to exit, then remove its namespaces")
     r.add_argument("--run-id", type=int, required=True)

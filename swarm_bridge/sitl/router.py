@@ -1,4 +1,4 @@
-"""A Zenoh router in a Python process: `python -m swarm_bridge.router --listen udp/127.0.0.1:7447 [--connect EP]`.
+"""A Zenoh router in a Python process: `python -m swarm_bridge.sitl.router --listen udp/127.0.0.1:7447 [--connect EP]`.
 
 zenohd is not part of the install; the eclipse-zenoh package opens a session in `router` mode, which routes
 between every session connected to it exactly as zenohd does (docs/network.md). Multicast and gossip scouting
@@ -28,12 +28,12 @@ def router_config(listen: list[str], connect: list[str]) -> zenoh.Config:
     cfg.insert_json5("connect/exit_on_failure", "false")
     cfg.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000,
                                                   "period_increase_factor": 2}))
-    cfg.insert_json5("transport/link/tx/lease", "3000")  # as the clients' (swarm_bridge.netsitl.LEASE_MS)
+    cfg.insert_json5("transport/link/tx/lease", "3000")  # as the clients' (swarm_bridge.sitl.netsitl.LEASE_MS)
     return cfg
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m swarm_bridge.router", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m swarm_bridge.sitl.router", description=__doc__)
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT")
     a = p.parse_args(argv)

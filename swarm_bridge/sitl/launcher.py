@@ -37,11 +37,12 @@ from sim.policy_runtime import OnnxSwarmPolicy
 from sim.seeds import eval_episode_seeds
 from sim.worlds import ConfigError, load_world
 from swarm_bridge.auth import BusAuth
-from swarm_bridge.bus import BusConfigError, GroundStation, zenoh_config
+from swarm_bridge.bus import BusConfigError, zenoh_config
 from swarm_bridge.keys import GROUND_ID, KeyDirError, Roster, load_roster, make_key_dir
 from swarm_bridge.payload import Mission
-from swarm_bridge.procs import Child, ChildGroup
-from swarm_bridge.truthlog import TruthLog
+from swarm_bridge.sitl.ground_station import GroundStation
+from swarm_bridge.sitl.procs import Child, ChildGroup
+from swarm_bridge.sitl.truthlog import TruthLog
 
 PY = sys.executable
 MISSION_REPEAT_S = 0.5  # wall: the mission is re-published so a late subscriber still hears it
@@ -107,7 +108,7 @@ class SitlOptions:
     dynamics: tuple[str, ...] = ()  # further emulator flags: --velocity-tau, --wind-* (see emulator_dynamics_argv)
     safety: str = "on"  # the agents' separation filter (swarm-agent --safety)
     hosts: str = "local"  # "netns": every vehicle and the ground station on a host (namespace) of its own
-    net_config: Path | None = None  # the --hosts netns TOML (swarm_bridge.netsitl.NetConfig)
+    net_config: Path | None = None  # the --hosts netns TOML (swarm_bridge.sitl.netsitl.NetConfig)
     tracking_tau: float = 0.0  # s: the agents' velocity-lag compensation (swarm-agent --tracking-tau); 0: none
 
 
@@ -123,7 +124,7 @@ class EpisodeResult:
     start_speeds: list[float] = field(default_factory=list)
     safety: dict[str, int] = field(default_factory=dict)  # the agents' filter counts, summed: ticks, interventions, infeasible
     agent_states: dict[str, dict] = field(default_factory=dict)  # each agent's last status, abridged
-    extra: dict[str, Any] = field(default_factory=dict)  # what a subclass adds (swarm_bridge.netsitl)
+    extra: dict[str, Any] = field(default_factory=dict)  # what a subclass adds (swarm_bridge.sitl.netsitl)
 
     def to_dict(self) -> dict[str, Any]:
         d = {"index": self.index, "seed": self.seed, "wall_s": round(self.wall_s, 2), "error": self.error,
@@ -224,7 +225,7 @@ class SitlRun:
                                               ep_dir / f"agent{v['sysid']}.log"))
         return agents
 
-    # ---- where the processes run (swarm_bridge.netsitl overrides these for --hosts netns) --------------
+    # ---- where the processes run (swarm_bridge.sitl.netsitl overrides these for --hosts netns) --------------
     def _emulator_argv(self, argv: list[str]) -> list[str]:
         return argv
 
@@ -494,7 +495,7 @@ def main(argv: list[str] | None = None) -> int:
         opts.zenoh_config = Path(a.zenoh_config) if a.zenoh_config else None
         opts.hosts, opts.net_config = a.hosts, Path(a.net_config) if a.net_config else None
         if a.hosts == "netns":  # docs/network.md
-            from swarm_bridge.netsitl import NetSitlRun
+            from swarm_bridge.sitl.netsitl import NetSitlRun
             run = NetSitlRun(opts)
         elif a.net_config:
             raise ValueError("--net-config needs --hosts netns")
