@@ -4,8 +4,9 @@ Keys: swarm/<swarm>/uav/<id>/obs (binary, see payload), swarm/<swarm>/uav/<id>/s
 (JSON). With a key directory (swarm_bridge.auth) every sample is signed on the way out and verified on the way in:
 sender, role, signature and counter; without one (insecure, tests of the payloads only) payloads travel bare.
 Staleness is measured on the receiver's vehicle clock (time_boot_ms of its own flight controller) from the
-sample's arrival: that clock runs at the emulator's speed, so bounds mean the same at --speed 1 and 10, and it
-needs no clock shared between vehicles (each flight controller boots at its own time).
+sample's arrival, plus how much later than the quickest recent delivery from that sender it arrived
+(swarm_bridge.transit): that clock runs at the emulator's speed, so bounds mean the same at --speed 1 and 10, and
+it needs no clock shared between vehicles (each flight controller boots at its own time).
 
 The Zenoh session comes from a JSON5 config file when one is given (endpoints, TLS / mutual TLS, access control:
 see docs/security.md), else from the built-in peer setup; endpoints given as flags override the file's. A ground
@@ -26,6 +27,7 @@ import zenoh
 from sim.contract import LEADER
 from swarm_bridge.auth import AuthError, BusAuth, Verifier
 from swarm_bridge.payload import Mission, ObsSample, PayloadError, decode_mission, decode_obs, encode_obs, encode_status
+from swarm_bridge.transit import LatenessTracker
 
 log = logging.getLogger("swarm_bridge.bus")
 SEQ_RESTART_WINDOW = 1000  # a seq this far below the last one is a restarted sender, not a late duplicate
@@ -92,15 +94,17 @@ def uav_id_of(key: str) -> int | None:
 
 @dataclass
 class Teammate:
-    """The freshest sample heard from one teammate, and when (receiver's vehicle clock, ms)."""
+    """The freshest sample heard from one teammate, when (receiver's vehicle clock, ms), and how late it arrived
+    beyond the quickest delivery from that teammate lately (swarm_bridge.transit): its age counts both."""
 
     sample: ObsSample
     arrived_ms: float | None
+    late_ms: float = 0.0
 
     def age_ms(self, now_ms: float | None) -> float:
         if now_ms is None or self.arrived_ms is None:
             return float("inf")
-        return max(0.0, now_ms - self.arrived_ms)
+        return max(0.0, now_ms - self.arrived_ms) + self.late_ms
 
 
 class DropCounter:
@@ -133,6 +137,7 @@ class Bus:
                  config_file: str | Path | None = None):
         self.swarm, self.uav_id, self.obs_dim = swarm, uav_id, obs_dim
         self.vehicle_clock = vehicle_clock
+        self._lateness, self._lateness_lock = LatenessTracker(), threading.Lock()
         self.listen, self.connect, self.multicast = list(listen), list(connect), multicast
         self.config_file = config_file
         self.on_mission = on_mission
@@ -214,7 +219,10 @@ class Bus:
         if self.verifier is None and prev is not None and prev.sample.seq - SEQ_RESTART_WINDOW < s.seq <= prev.sample.seq:
             self._drop("out_of_order")  # unsigned only: signed samples are ordered by their counter
             return
-        self.teammates[sender] = Teammate(s, self.vehicle_clock())  # one reference swap: readers see old or new
+        arrived = self.vehicle_clock()
+        with self._lateness_lock:  # Zenoh may call back on several threads
+            late = self._lateness.observe(sender, arrived, s.t_ms)
+        self.teammates[sender] = Teammate(s, arrived, late)  # one reference swap: readers see old or new
         self._counts.accept()
 
     def _on_mission(self, sample: zenoh.Sample) -> None:
