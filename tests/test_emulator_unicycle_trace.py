@@ -1,6 +1,9 @@
-"""The unicycle airframe stays bit-identical to the kinematics swarm-sitl has always flown (the sim-to-SITL fidelity
+"""The unicycle airframe stays identical to the kinematics swarm-sitl has always flown (the sim-to-SITL fidelity
 rests on it): a fixed script of real MAVLink frames, delivered over loopback UDP to the emulator's own sockets and
-stepped tick by tick, must reproduce a trace recorded before the airframes existed, to the last bit.
+stepped tick by tick, must reproduce a trace recorded before the airframes existed. Two runs on one machine agree to
+the last bit; against the stored trace, recorded on another CPU, to 1e-9 (numpy's vectorised sin, cos and hypot
+differ in the last bit between CPUs with and without AVX-512, about 1e-14 here: a behaviour change moves the trace
+by far more).
 
 Regenerate (only when the unicycle's behaviour is meant to change): `python tests/test_emulator_unicycle_trace.py`."""
 
@@ -131,14 +134,21 @@ def trace(flavour: str, start_at_spawn_state: bool) -> dict[str, np.ndarray]:
 CASES = [("px4", True), ("px4", False), ("ardupilot", True)]
 
 
+TRACE_ATOL = 1e-9  # the recorded trace, across CPUs (module docstring)
+
+
 @pytest.mark.parametrize("flavour,spawn_start", CASES)
-def test_unicycle_trace_is_bit_identical(flavour, spawn_start):
+def test_unicycle_trace_matches_the_recorded_one(flavour, spawn_start):
     ref = np.load(TRACE)
     got = trace(flavour, spawn_start)
     key = f"{flavour}_{int(spawn_start)}"
     assert got["steps"].shape[0] > 100  # the episode ran: the trace covers what the step scoring sees
     for name, arr in got.items():
-        np.testing.assert_array_equal(arr, ref[f"{key}_{name}"], err_msg=f"{key} {name}")
+        assert arr.shape == ref[f"{key}_{name}"].shape, f"{key} {name}"
+        np.testing.assert_allclose(arr, ref[f"{key}_{name}"], rtol=0, atol=TRACE_ATOL, err_msg=f"{key} {name}")
+    again = trace(flavour, spawn_start)
+    for name, arr in got.items():  # deterministic on one machine: to the last bit
+        np.testing.assert_array_equal(arr, again[name], err_msg=f"{key} {name} (second run)")
 
 
 if __name__ == "__main__":

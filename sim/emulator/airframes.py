@@ -6,8 +6,8 @@ the vehicle moves:
 
 - `unicycle`: the paper's kinematics (sim.contract.step_dynamics, eq. 1), exactly as the simulator and the policy
   know them: speed along the heading within [v_min, v_max] while flying setpoints, at most u_max along and
-  omega_max across. This is the airframe swarm-sitl flies by default, and it must stay bit-identical to what it
-  always was (tests/test_emulator_unicycle_trace.py).
+  omega_max across. This is the airframe swarm-sitl flies by default, and it must stay identical to what it
+  always was (tests/test_emulator_unicycle_trace.py: to 1e-9 across CPUs, bit for bit on one).
 - `multirotor`: a multirotor under PX4 / ArduCopter position control. The velocity follows its setpoint as a
   first-order lag of time constant `velocity_tau` (the closed velocity loop: PX4's MPC_XY_VEL_P_ACC = 1.8 is about
   0.55 s), the commanded acceleration is limited by the tilt limit (g tan(tilt)) and, where the autopilot itself
