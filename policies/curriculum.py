@@ -16,10 +16,12 @@ import numpy as np
 class CurriculumConfig:
     """[curriculum]. The defaults are the recipe's (configs/train/acmasac.toml)."""
 
-    # (decision) stages 4 and 5 average the leader's speed-match reward over the followers instead of summing it
-    # (same geometry and metrics as world4 / world5): with the sum, every policy trained there flew off the map
-    # (docs/world.md, Rewards)
-    worlds: tuple[str, ...] = ("world1", "world2", "world3", "world4_meanmatch", "world5_meanmatch")
+    worlds: tuple[str, ...] = ("world1", "world2", "world3", "world4", "world5")
+    # per stage, the leader's speed-match reward r_s1 over the followers: "sum" (the paper) or "mean" replaces the
+    # world's own leader_speed_match while training (a reward option, not a world); "world" keeps the world's. A
+    # config that sets worlds but not this key gets "world" for every stage. (decision) stages 4 and 5 average it:
+    # with the sum, every policy trained there flew off the map (docs/world.md, Rewards)
+    leader_speed_match: tuple[str, ...] = ("sum", "sum", "sum", "mean", "mean")
     window: int = 15
     sr_threshold: float = 0.9
     cv_threshold: float = 0.3
@@ -43,6 +45,12 @@ class CurriculumManager:
     @property
     def world(self) -> str:
         return self.cfg.worlds[self.stage - 1]
+
+    @property
+    def speed_match(self) -> str | None:
+        """The leader's speed-match reward of the current stage ("sum" or "mean"), None for the world's own."""
+        v = self.cfg.leader_speed_match[self.stage - 1]
+        return None if v == "world" else v
 
     @property
     def final(self) -> bool:

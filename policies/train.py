@@ -70,7 +70,9 @@ class Trainer:
     # -- environments --------------------------------------------------------------------------
     def _make_env(self) -> None:
         r = self.cfg.run
-        self.world = load_world(self.curriculum.world, observation_profile=r.profile)
+        match = self.curriculum.speed_match
+        self.world = load_world(self.curriculum.world, observation_profile=r.profile,
+                                **({} if match is None else {"leader_speed_match": match}))
         self.env = BatchedSwarmEnv(self.world, r.num_envs)
         # training seeds: derived from (run seed, stage); evaluation uses a disjoint base (policies.evaluate)
         self.obs = self.env.reset(seeds=rng.derive_seed(np.uint64(r.seed), np.uint64(self.curriculum.stage),
@@ -335,6 +337,9 @@ def apply_overrides(cfg: TrainConfig, items: list[str]) -> TrainConfig:
         except tomllib.TOMLDecodeError as exc:
             raise SystemExit(f"swarm-train: --set {item!r}: the value is not TOML: {exc}") from exc
         written.setdefault(table, {})[name] = doc[table][name]
+    cur_set = written.get("curriculum", {})
+    if "worlds" in cur_set and "leader_speed_match" not in cur_set:
+        del doc["curriculum"]["leader_speed_match"]  # new worlds, as in a file: each world's own reward option
     out = build_train_config(doc, f"{cfg.source} (with --set {' '.join(items)})")
     check_method_keys(out.run.algorithm, written, f"{cfg.source} (with --set {' '.join(items)})")
     out.source = cfg.source

@@ -100,6 +100,7 @@ TRAIN_SCHEMA: dict[tuple[str, str], Spec] = {
     ("curriculum", "rho_min"): _SHARE, ("mlp", "exploration_noise"): _SHARE, ("sac", "bc_coef"): Number(0.0, None),
     ("mlp", "hidden"): Items(_COUNT), ("curriculum", "max_episodes_per_stage"): Items(_COUNT),
     ("curriculum", "worlds"): Items(Text()),  # and each must name a world (world_path), checked below
+    ("curriculum", "leader_speed_match"): Items(Choice(("sum", "mean", "world"))),
 }
 
 
@@ -146,11 +147,16 @@ def build_train_config(doc: dict, source: str = "<dict>") -> TrainConfig:
     run = _section(source, "run", RunConfig, doc.get("run", {}))
     sac = _section(source, "sac", SACConfig, doc.get("sac", {}))
     cur = _section(source, "curriculum", CurriculumConfig, doc.get("curriculum", {}))
+    if "worlds" in doc.get("curriculum", {}) and "leader_speed_match" not in doc["curriculum"]:
+        cur.leader_speed_match = ("world",) * len(cur.worlds)  # other worlds: each its own reward option
     mlp = _section(source, "mlp", MLPConfig, doc.get("mlp", {}))
     sac.profile = run.profile
     if len(cur.max_episodes_per_stage) != len(cur.worlds):
         raise ConfigError(f"{source}: key 'curriculum.max_episodes_per_stage': expected {len(cur.worlds)} entries "
                           f"(one per world), got {len(cur.max_episodes_per_stage)}")
+    if len(cur.leader_speed_match) != len(cur.worlds):
+        raise ConfigError(f"{source}: key 'curriculum.leader_speed_match': expected {len(cur.worlds)} entries "
+                          f"(one per world), got {len(cur.leader_speed_match)}")
     if run.algorithm in SINGLE_WORLD and len(cur.worlds) != 1:
         raise ConfigError(f"{source}: key 'curriculum.worlds': run.algorithm = {run.algorithm!r} trains on one world "
                           f"(no curriculum), got {list(cur.worlds)}")

@@ -146,7 +146,7 @@ def test_curriculum_changes_stage_only_for_the_curriculum_methods(runs):
     base, states = runs
     for m in ("amasac", "masac", "maddpg"):
         rows = episodes(base / m / "seed1")
-        assert rows and {r["stage"] for r in rows} == {"1"} and {r["world"] for r in rows} == {"world5_meanmatch"}
+        assert rows and {r["stage"] for r in rows} == {"1"} and {r["world"] for r in rows} == {"world5"}
         assert states[m]["curriculum"]["stage"] == 1
     assert states["cmasac"]["curriculum"]["stage"] > 1 and (base / "cmasac" / "seed1" / "stage1.pt").is_file()
 

@@ -344,6 +344,34 @@ def test_proposed_shield_replay_stores_the_policy_action_and_penalises_the_corre
     assert not np.any(trainer._shield_penalty(flown2, learnt2, fm)[1])
 
 
+def test_the_stage_world_takes_the_curriculum_speed_match_and_scores_like_the_old_meanmatch_world(tmp_path):
+    """curriculum.leader_speed_match is a reward option of training: stage k flies world k with the stage's entry in
+    place of the world's own leader_speed_match; world5 with "mean" is the world the recipe used to name
+    world5_meanmatch (every key equal), and a list of the wrong length is refused naming the key."""
+    import dataclasses
+
+    from policies.train import Trainer
+    from policies.train_config import build_train_config
+    from sim.worlds import load_world
+
+    cfg = load_train_config(CONFIG)
+    cfg.run.num_envs = 2
+    trainer = Trainer(cfg, tmp_path / "run")
+    assert (trainer.world.name, trainer.world.leader_speed_match) == ("world1", "sum")
+    trainer.curriculum.stage = 5
+    trainer._make_env()
+    want = dataclasses.replace(load_world("world5_meanmatch", observation_profile=cfg.run.profile), name="world5")
+    assert trainer.world == want and trainer.env.world.leader_speed_match == "mean"
+    with pytest.raises(ConfigError, match="curriculum.leader_speed_match.*expected 5 entries"):
+        build_train_config({"curriculum": {"leader_speed_match": ["mean"]}}, "t.toml")
+    own = build_train_config({"curriculum": {"worlds": ["world5_meanmatch"], "max_episodes_per_stage": [9]}}, "t.toml")
+    assert own.curriculum.leader_speed_match == ("world",)  # worlds set, the key not: each world's own
+    t2 = Trainer(own, tmp_path / "run2")
+    assert t2.world.leader_speed_match == "mean" and t2.world.name == "world5_meanmatch"
+    with pytest.raises(ConfigError, match="curriculum.leader_speed_match"):
+        build_train_config({"curriculum": {"leader_speed_match": ["sum", "sum", "sum", "mean", "median"]}}, "t.toml")
+
+
 def test_proposed_shield_replay_without_the_shield_is_refused():
     """A setting that would be accepted and then ignored is an error that names the key."""
     from policies.train_config import build_train_config
@@ -368,7 +396,8 @@ def test_the_recipe_is_the_dataclass_defaults():
     assert dataclasses.asdict(cfg.curriculum) == dataclasses.asdict(CurriculumConfig())
     r, c = cfg.run, cfg.curriculum
     assert (r.num_envs, r.threads, r.critic_transfer, r.snapshot_every_s, r.max_minutes) == (16, 1, "keep", 60.0, 105.0)
-    assert c.worlds == ("world1", "world2", "world3", "world4_meanmatch", "world5_meanmatch")
+    assert c.worlds == ("world1", "world2", "world3", "world4", "world5")
+    assert c.leader_speed_match == ("sum", "sum", "sum", "mean", "mean")
     assert c.max_episodes_per_stage == (1500, 800, 800, 800, 100000)
     assert (cfg.sac.init_alpha, cfg.sac.reward_scale_leader, cfg.sac.reward_scale_follower, cfg.sac.bf16) == (0.05, 0.1, 0.01, False)
     doc = tomllib.loads(Path(CONFIG).read_text())
