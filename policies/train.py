@@ -191,6 +191,8 @@ class Trainer:
         """Per-step reward penalties (leader (E,), followers (E, F)) for the filter's change to the stored action:
         zero unless run.shield_replay = "proposed" (then coef x the change's Euclidean norm, normalised units)."""
         r = self.cfg.run
+        if not (r.shield and r.shield_replay == "proposed"):  # stored = flown: nothing to pay, no work per step
+            return np.zeros(flown.shape[0]), np.zeros(fm.shape)
         change = np.linalg.norm(learnt.astype(np.float64) - flown, axis=-1)  # (E, 1 + F)
         return r.shield_penalty_leader * change[:, 0], r.shield_penalty_follower * change[:, 1:] * fm
 
