@@ -61,7 +61,7 @@ class SACConfig:
     # (decision, beyond the paper) > 0: each actor's loss adds bc_coef times the squared distance of its mean
     # action to the replayed one, a behaviour-cloning anchor as in TD3+BC (Fujimoto and Gu, NeurIPS 2021) but in
     # units of the scaled Q (no division by the batch's |Q|: a fresh critic's Q is near 0 and would blow the SAC
-    # term up). With run.shield and run.explore = false the replay holds the policy's own mean actions as the
+    # term up). With a shielded stage and run.explore = false the replay holds the policy's own mean actions as the
     # separation filter let them fly, so the actors learn the filter's corrections (docs/safety.md). 0: the
     # plain SAC loss (the paper).
     bc_coef: float = 0.0

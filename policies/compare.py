@@ -7,7 +7,10 @@ worlds and evaluation seeds; one JSON, the figures, a markdown table and the pap
 Layout it discovers (docs/methods.md): RUNS/<method>/seed<S>/ is the folder of
 `swarm-train --config configs/train/<config>.toml --out RUNS/<method>/seed<S> --seed S`. Its policy
 is RUNS/<method>/seed<S>/policy/ (a swarm-export folder: what flies) when present, else the run's
-final checkpoint.pt (the same actors through torch). There is no checkpoint selection: the final
+final checkpoint.pt (the same actors through torch). A sealed run (scripts/seal_run.sh) keeps only
+policy/, exported from the final checkpoint, and episodes.csv; its budget and counters are read from
+the manifest, so finished runs can be kept in the repository and a comparison gathered across
+machines. There is no checkpoint selection: the final
 policy of the budget is the method's. A run whose saved run.algorithm is not <method>, or that
 has not reached its run.max_updates, is refused (--allow-incomplete scores it anyway, marked).
 rrtstar and apf need no folder.
@@ -55,36 +58,49 @@ def discover(runs: Path, method: str, allow_incomplete: bool = False) -> dict[st
         if not folder.is_dir():
             continue
         seed = folder.name[len("seed"):]
-        ckpt = folder / "checkpoint.pt"
-        if not ckpt.is_file():
-            raise ValueError(f"{folder}: no checkpoint.pt (train it with swarm-train --out {folder} --seed {seed})")
-        from policies.checkpoint import load
-
-        state = load(ckpt)
-        run_cfg = state.get("config", {}).get("run", {})
+        config, counters, stage = _run_facts(folder, seed)
+        run_cfg = config.get("run", {})
         algorithm = run_cfg.get("algorithm", "acmasac")
         if algorithm != method:
             raise ValueError(f"{folder}: trained with run.algorithm = {algorithm!r}, not {method!r}")
-        counters = state.get("counters", {})
         budget = int(run_cfg.get("max_updates", 0))
         complete = bool(budget) and counters.get("updates", 0) >= budget
         if not complete and not allow_incomplete:
             raise ValueError(f"{folder}: {counters.get('updates', 0)} of run.max_updates = {budget} updates: not finished "
                              "(resume it with swarm-train --resume, or pass --allow-incomplete)")
-        policy_dir = folder / "policy"
+        policy_dir, ckpt = folder / "policy", folder / "checkpoint.pt"
         record = {"folder": str(folder), "kind": "onnx" if (policy_dir / "manifest.json").is_file() else "checkpoint",
-                  "algorithm": algorithm, "config": state.get("config", {}).get("source"), "run_seed": run_cfg.get("seed"),
+                  "sealed": not ckpt.is_file(),
+                  "algorithm": algorithm, "config": config.get("source"), "run_seed": run_cfg.get("seed"),
                   "updates": counters.get("updates"), "transitions": counters.get("transitions"),
                   "episodes": counters.get("episodes"), "wall_minutes": round(counters.get("wall_s", 0.0) / 60, 1),
-                  "max_updates": budget, "complete": complete,
-                  "stage": state.get("curriculum", {}).get("stage"),
+                  "max_updates": budget, "complete": complete, "stage": stage,
                   "curriculum_complete": bool(counters.get("curriculum_complete") or counters.get("finished"))}
         record["policy"] = str(policy_dir if record["kind"] == "onnx" else ckpt)
         found[seed] = record
-        del state
     if not found:
         raise ValueError(f"{runs / method}: no seed*/ run folders (layout: {runs}/{method}/seed<S>/, see docs/methods.md)")
     return found
+
+
+def _run_facts(folder: Path, seed: str) -> tuple[dict, dict, int | None]:
+    """(saved config, counters, curriculum stage) of a run folder: from its final checkpoint.pt, or, for a sealed
+    run (scripts/seal_run.sh: the exported policy/ and episodes.csv, what a repository can keep when the checkpoint
+    and its replay cannot be), from the manifest that swarm-export wrote from that same checkpoint."""
+    ckpt, manifest = folder / "checkpoint.pt", folder / "policy" / "manifest.json"
+    if ckpt.is_file():
+        from policies.checkpoint import load
+
+        state = load(ckpt)
+        return state.get("config", {}), state.get("counters", {}), state.get("curriculum", {}).get("stage")
+    if manifest.is_file():
+        training = json.loads(manifest.read_text()).get("training", {})
+        if not str(training.get("checkpoint", "")).endswith("checkpoint.pt"):
+            raise ValueError(f"{manifest}: exported from {training.get('checkpoint')!r}, not a run's final checkpoint.pt")
+        history = training.get("curriculum", [])
+        return training.get("config", {}), training.get("counters", {}), len(history) + 1 if history else 1
+    raise ValueError(f"{folder}: no checkpoint.pt and no policy/manifest.json "
+                     f"(train it with swarm-train --out {folder} --seed {seed}, or seal it with scripts/seal_run.sh)")
 
 
 # -- evaluation --------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """The AC-MASAC paper's four comparison claims judged on a comparison (policies.compare), and the
 markdown report that states them with the tables.
 
-How each claim is decided (docs/methods.md, Claims), always on the means across training seeds:
+How each claim is decided (docs/methods.md, How the claims are judged), always on the means across training seeds:
 1. "AC-MASAC has the highest SR on every world": held when on every world its SR is >= every other
    method's (ties are named).
 2. "FKR more than 15% above C-MASAC on average": the mean over worlds of FKR_AC / FKR_C - 1 > 0.15

@@ -22,6 +22,13 @@ class CurriculumConfig:
     # config that sets worlds but not this key gets "world" for every stage. (decision) stages 4 and 5 average it:
     # with the sum, every policy trained there flew off the map (docs/world.md, Rewards)
     leader_speed_match: tuple[str, ...] = ("sum", "sum", "sum", "mean", "mean")
+    # per stage, the training shield (docs/safety.md, section 2): "off" (the world flies the policy's actions),
+    # "flown" (every action, exploration included, flies through the onboard separation filter and the replay stores
+    # it as flown: episodes are not cut short by collisions the filter would prevent, and the policy can come to
+    # rely on it) or "proposed" (the world flies the filtered action, the replay stores the policy's own with the
+    # flown outcome and a penalty for the filter's change: Alshiekh et al. 2018, "Safe reinforcement learning via
+    # shielding", shield with punishment). A config that sets worlds but not this key gets "off" for every stage
+    shield: tuple[str, ...] = ("off", "off", "off", "off", "off")
     window: int = 15
     sr_threshold: float = 0.9
     cv_threshold: float = 0.3
@@ -51,6 +58,11 @@ class CurriculumManager:
         """The leader's speed-match reward of the current stage ("sum" or "mean"), None for the world's own."""
         v = self.cfg.leader_speed_match[self.stage - 1]
         return None if v == "world" else v
+
+    @property
+    def shield(self) -> str:
+        """The current stage's training shield: "off", "flown" or "proposed"."""
+        return self.cfg.shield[self.stage - 1]
 
     @property
     def final(self) -> bool:

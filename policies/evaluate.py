@@ -14,6 +14,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,7 @@ from sim.metrics import EpisodeCollector
 from sim.policy_runtime import OnnxSwarmPolicy
 from sim.recorder import TrajectoryRecorder
 from sim.config_schema import one_line, refuse
-from swarm_bridge.safety import InterventionStats, SafetyParams, filter_world
+from swarm_bridge.safety import InterventionStats, SafetyParams, add_filter_flags, filter_from_flags, filter_world
 
 eval_seeds = eval_slot_seeds
 
@@ -160,8 +161,9 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
         if done.all():
             break
     summary = collector.summary()
+    filter_doc = None if stats is None else stats.summary() | {"enabled": True, "params": asdict(safety)}
     summary.update({"world": world, "seed": seed, "p_drop": p_drop, "drop_mode": drop_mode, "profile": policy.profile,
-                    "eval_seed_base": EVAL_SEED_BASE, "safety": None if stats is None else stats.summary() | {"enabled": True}})
+                    "eval_seed_base": EVAL_SEED_BASE, "safety": filter_doc})
     return summary, recorder.episodes
 
 
@@ -200,8 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--static-obstacles", action="store_true", help="override obstacle_motion = static")
     ap.add_argument("--paper-world", action="store_true",
                     help="the paper's world: vehicle_collision_radius = separation_radius = 0 (docs/safety.md)")
-    ap.add_argument("--safety", choices=("on", "off"), default="off",
-                    help="run the onboard separation filter on every vehicle (as swarm-sitl --safety on does)")
+    add_filter_flags(ap, "off", "every vehicle of every episode")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
@@ -211,6 +212,10 @@ def main(argv: list[str] | None = None) -> int:
         policy = load_policy(args.policy)
     except Exception as exc:  # a truncated ONNX graph, a corrupt checkpoint, a bad manifest: say which, in one line
         return _fail(f"cannot load policy {args.policy}: {one_line(exc)}")
+    try:
+        safety = filter_from_flags(args)
+    except ValueError as exc:
+        return _fail(one_line(exc))
     worlds = [w for w in args.world.split(",") if w]
     overrides = {"obstacle_motion": "static"} if args.static_obstacles else {}
     if args.paper_world:
@@ -220,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
     for w in worlds:
         try:
             summary, trajs = evaluate(policy, w, args.episodes, args.seed, args.p_drop, args.drop_mode,
-                                      overrides=overrides, safety=SafetyParams() if args.safety == "on" else None)
+                                      overrides=overrides, safety=safety)
         except ValueError as exc:  # an unknown world, a bad world file or option (ConfigError is a ValueError)
             return _fail(one_line(exc))
         summary["policy"] = str(args.policy)

@@ -24,14 +24,15 @@ import torch
 
 from policies.acmasac import UPDATE_METRICS
 from policies.checkpoint import load, save_atomic
+from policies.selection import SelectionState, record, score_snapshot
 from policies.curriculum import CurriculumManager
 from policies.methods import build_learner
 from policies.replay import StageReplay
-from policies.train_config import TrainConfig, build_train_config, check_method_keys, load_train_config
+from policies.train_config import refuse_idle_keys, TrainConfig, build_train_config, check_method_keys, load_train_config
 from sim import rng
 from sim.env import BatchedSwarmEnv
 from sim.worlds import load_world
-from swarm_bridge.safety import filter_world_normalised
+from swarm_bridge.safety import SafetyParams, filter_world_normalised
 
 CHECKPOINT = "checkpoint.pt"
 EPISODE_FIELDS = ("episode", "stage", "world", "updates", "transitions", "success", "fkr", "return", "length", "outcome", "wall_s")
@@ -59,12 +60,14 @@ class Trainer:
         c = cfg.curriculum
         self.replay = StageReplay(len(c.worlds), cfg.run.replay_capacity, self.max_followers, obs_dim, c.rho_base, c.rho_decay, c.rho_min)
         self.curriculum = CurriculumManager(c)
+        self._shield_params = SafetyParams(d_safe=cfg.run.shield_d_safe)
         self.np_rng = np.random.default_rng(cfg.run.seed)
         self.updates = self.transitions = self.episodes = 0
         self.wall_s = 0.0  # accumulated over sessions
         self.actor_frozen_until = 0  # update count before which only the critic learns (post-transfer warm-up)
         self.finished = False
         self.curriculum_complete = False  # run.after_curriculum = "continue": the last stage is done, training goes on
+        self.selection = SelectionState()  # run.select_every_updates: the in-run validation selection (policies.selection)
         self._make_env()
 
     # -- environments --------------------------------------------------------------------------
@@ -88,7 +91,7 @@ class Trainer:
     def _counters(self) -> dict:
         return {"updates": self.updates, "transitions": self.transitions, "episodes": self.episodes,
                 "wall_s": self.wall_s, "finished": self.finished, "actor_frozen_until": self.actor_frozen_until,
-                "curriculum_complete": self.curriculum_complete}
+                "curriculum_complete": self.curriculum_complete, "selection": self.selection.to_dict()}
 
     def save(self, name: str = CHECKPOINT) -> None:
         save_atomic(self.state(), self.out / name)
@@ -116,6 +119,7 @@ class Trainer:
             c["updates"], c["transitions"], c["episodes"], c["wall_s"], c["finished"])
         self.actor_frozen_until = c.get("actor_frozen_until", 0)
         self.curriculum_complete = c.get("curriculum_complete", False)
+        self.selection = SelectionState.from_dict(c.get("selection"))
         saved_warmup = s["config"]["run"].get("critic_warmup_updates", 1000)
         if self.actor_frozen_until and saved_warmup != self.cfg.run.critic_warmup_updates:
             # a resume that changes the warm-up applies it to the stage in progress too
@@ -168,12 +172,13 @@ class Trainer:
 
     # -- the loop ------------------------------------------------------------------------------
     def _shielded(self, act: np.ndarray) -> np.ndarray:
-        """run.shield: the normalised actions after the onboard separation filter, as the vehicles would fly them."""
-        return filter_world_normalised(self.env, act)
+        """A shielded stage: the normalised actions after the onboard separation filter (d_safe = run.shield_d_safe),
+        as the vehicles would fly them."""
+        return filter_world_normalised(self.env, act, self._shield_params)
 
     def _behaviour(self, zl: np.ndarray, zf: np.ndarray, fm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(flown, learnt): the normalised actions the world steps and those the replay stores. Uniform random during
-        stage 1's warm-up, else the policy's sample (its mean with run.explore = false); with run.shield the world
+        stage 1's warm-up, else the policy's sample (its mean with run.explore = false); on a shielded stage the world
         flies them through the separation filter, and the replay keeps the filtered action ("flown") or the policy's
         own ("proposed", penalised in `_shield_penalty`)."""
         r = self.cfg.run
@@ -182,16 +187,17 @@ class Trainer:
                 [np.ones((r.num_envs, 1, 1)), fm[..., None]], axis=1)
         else:
             act = self.learner.act(zl, zf, fm, deterministic=not r.explore)
-        if not r.shield:
+        shield = self.curriculum.shield
+        if shield == "off":
             return act, act
         flown = self._shielded(act)
-        return flown, (act if r.shield_replay == "proposed" else flown)
+        return flown, (act if shield == "proposed" else flown)
 
     def _shield_penalty(self, flown: np.ndarray, learnt: np.ndarray, fm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-step reward penalties (leader (E,), followers (E, F)) for the filter's change to the stored action:
-        zero unless run.shield_replay = "proposed" (then coef x the change's Euclidean norm, normalised units)."""
+        zero unless the stage's shield is "proposed" (then coef x the change's Euclidean norm, normalised units)."""
         r = self.cfg.run
-        if not (r.shield and r.shield_replay == "proposed"):  # stored = flown: nothing to pay, no work per step
+        if self.curriculum.shield != "proposed":  # stored = flown: nothing to pay, no work per step
             return np.zeros(flown.shape[0]), np.zeros(fm.shape)
         change = np.linalg.norm(learnt.astype(np.float64) - flown, axis=-1)  # (E, 1 + F)
         return r.shield_penalty_leader * change[:, 0], r.shield_penalty_follower * change[:, 1:] * fm
@@ -250,6 +256,7 @@ class Trainer:
                 if r.snapshot_every_s > 0 and now - last_snap >= r.snapshot_every_s:
                     self.save_snapshot()
                     last_snap = now
+                self._select_if_due()
         finally:
             self.wall_s = wall0 + (time.monotonic() - start)
             self.save()
@@ -257,6 +264,24 @@ class Trainer:
         if self.finished:
             (self.out / "curriculum.json").write_text(json.dumps(self.curriculum.history, indent=2))
             print(f"[train] curriculum complete: {json.dumps(self.curriculum.history)}", flush=True)
+
+    def _select_if_due(self) -> None:
+        """run.select_every_updates: in the last stage, score the policy on validation seeds every N updates and keep
+        the best as best.pt (policies.selection). The first point is N updates into the stage."""
+        r, cur = self.cfg.run, self.curriculum
+        if not r.select_every_updates or not cur.final:
+            return
+        if self.selection.next_at == 0:
+            self.selection.next_at = self.updates + r.select_every_updates
+        if self.updates < self.selection.next_at:
+            return
+        self.selection.next_at += r.select_every_updates
+        snap = self.save_snapshot()
+        row = score_snapshot(snap, cur.world, r.select_episodes, r.select_seed)
+        best = record(self.out, self.selection, row, snap)
+        print(f"[train] validation at {self.updates} updates ({cur.world}, seed {r.select_seed}, {r.select_episodes} "
+              f"episodes, filter off): SR {row['sr']:.2f} FKR {row['fkr']:.3f} median min separation "
+              f"{row['min_sep_median']:.1f} m{' -> best.pt' if best else ''} (best: {self.selection.best_name})", flush=True)
 
     def _episodes(self, info: dict) -> bool:
         ep = info["episode"]
@@ -340,10 +365,13 @@ def apply_overrides(cfg: TrainConfig, items: list[str]) -> TrainConfig:
             raise SystemExit(f"swarm-train: --set {item!r}: the value is not TOML: {exc}") from exc
         written.setdefault(table, {})[name] = doc[table][name]
     cur_set = written.get("curriculum", {})
-    if "worlds" in cur_set and "leader_speed_match" not in cur_set:
-        del doc["curriculum"]["leader_speed_match"]  # new worlds, as in a file: each world's own reward option
-    out = build_train_config(doc, f"{cfg.source} (with --set {' '.join(items)})")
-    check_method_keys(out.run.algorithm, written, f"{cfg.source} (with --set {' '.join(items)})")
+    for key in ("leader_speed_match", "shield"):
+        if "worlds" in cur_set and key not in cur_set:
+            del doc["curriculum"][key]  # new worlds, as in a file: each world's own reward option, no shield
+    where = f"{cfg.source} (with --set {' '.join(items)})"
+    out = build_train_config(doc, where)
+    check_method_keys(out.run.algorithm, written, where)
+    refuse_idle_keys(out, written, where)
     out.source = cfg.source
     return out
 

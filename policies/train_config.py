@@ -45,22 +45,21 @@ class RunConfig:
     # when the last stage's criteria are met: "stop" the run there (the recipe) or "continue" training on the
     # last world until run.max_updates (a fixed budget, as the method comparison needs; docs/methods.md)
     after_curriculum: str = "stop"
-    # (decision) true: every action, exploration included, flies through the onboard separation filter
-    # (swarm_bridge.safety) before the world sees it, and the replay stores the action as flown ("shielded"
-    # training: episodes are not cut short by collisions the filter would have prevented in flight)
-    shield: bool = False
-    # (decision) with run.shield, what the replay learns from: "flown", the action after the filter (the policy
-    # never sees what it proposed, so it can come to rely on the filter), or "proposed", the policy's own action
-    # with the outcome of the flown one and a reward penalty for the change the filter made (Alshiekh et al. 2018,
-    # "Safe reinforcement learning via shielding", post-posed shield with punishment): the policy learns that
-    # actions the filter must correct cost more, and so to keep its distance by itself
-    shield_replay: str = "flown"
-    # with shield_replay = "proposed": raw reward per step of penalty_coef x |proposed - flown| (Euclidean norm in
+    # (decision) the per-stage shield schedule is curriculum.shield ("off", "flown", "proposed"); with a stage
+    # shielded, the separation filter (swarm_bridge.safety) flies the actions with this d_safe (m). Above the onboard
+    # filter's 5 m, a policy that learns to keep the training filter idle leaves the flight filter idle too
+    shield_d_safe: float = 5.0
+    # on a "proposed" stage: raw reward per step of penalty_coef x |proposed - flown| (Euclidean norm in
     # normalised [-1, 1] action units), per role; the follower's equals its crowding coefficient, so a full
     # correction (norm ~1) costs what hugging a teammate does, and the leader's likewise its crowding coefficient
     shield_penalty_leader: float = 5.0
     shield_penalty_follower: float = 100.0
-    # (decision) false: the behaviour policy flies its mean action (no exploration noise), so that with run.shield
+    # > 0: in the last stage, every this many updates the policy is scored on validation seeds and the best kept as
+    # RUN/best.pt (policies.selection: the checkpoint selection is part of the training command); 0: no selection
+    select_every_updates: int = 0
+    select_episodes: int = 40  # validation episodes per score, of the last stage's world, the filter off
+    select_seed: int = 1  # the validation seed (the reports use 0)
+    # (decision) false: the behaviour policy flies its mean action (no exploration noise), so that on a shielded stage
     # and sac.bc_coef the replayed actions are the policy's intent as the filter corrected it, not a noisy sample
     # (the mean of tanh-squashed noise is shrunk towards 0: cloning it makes a timid policy)
     explore: bool = True
@@ -84,7 +83,7 @@ class TrainConfig:
 
 CRITIC_TRANSFERS = ("reinit", "keep")
 AFTER_CURRICULUM = ("stop", "continue")
-SHIELD_REPLAYS = ("flown", "proposed")
+SHIELDS = ("off", "flown", "proposed")
 _COUNT, _SHARE = Number(1, None, integer=True), Number(0.0, 1.0)
 # The bounds and choices of the training keys, declared once (sim.config_schema); a key not named here takes
 # the plain spec of its default's type (a finite number, an integer >= 0, true / false, a string).
@@ -92,7 +91,8 @@ TRAIN_SCHEMA: dict[tuple[str, str], Spec] = {
     ("run", "num_envs"): _COUNT, ("run", "updates_per_step"): _COUNT, ("run", "threads"): _COUNT,
     ("run", "replay_capacity"): _COUNT, ("sac", "batch_size"): _COUNT, ("curriculum", "window"): _COUNT,
     ("run", "profile"): Choice(PROFILES), ("sac", "profile"): Choice(PROFILES), ("run", "algorithm"): Choice(LEARNED),
-    ("run", "after_curriculum"): Choice(AFTER_CURRICULUM), ("run", "shield_replay"): Choice(SHIELD_REPLAYS),
+    ("run", "after_curriculum"): Choice(AFTER_CURRICULUM), ("run", "shield_d_safe"): Number(0.5, 100.0),
+    ("run", "select_episodes"): _COUNT,
     ("run", "shield_penalty_leader"): Number(0.0, None), ("run", "shield_penalty_follower"): Number(0.0, None),
     ("run", "critic_transfer"): Choice(CRITIC_TRANSFERS),
     ("sac", "gamma"): _SHARE, ("sac", "tau"): _SHARE, ("curriculum", "sr_threshold"): _SHARE,
@@ -101,6 +101,7 @@ TRAIN_SCHEMA: dict[tuple[str, str], Spec] = {
     ("mlp", "hidden"): Items(_COUNT), ("curriculum", "max_episodes_per_stage"): Items(_COUNT),
     ("curriculum", "worlds"): Items(Text()),  # and each must name a world (world_path), checked below
     ("curriculum", "leader_speed_match"): Items(Choice(("sum", "mean", "world"))),
+    ("curriculum", "shield"): Items(Choice(SHIELDS)),
 }
 
 
@@ -149,23 +150,39 @@ def build_train_config(doc: dict, source: str = "<dict>") -> TrainConfig:
     cur = _section(source, "curriculum", CurriculumConfig, doc.get("curriculum", {}))
     if "worlds" in doc.get("curriculum", {}) and "leader_speed_match" not in doc["curriculum"]:
         cur.leader_speed_match = ("world",) * len(cur.worlds)  # other worlds: each its own reward option
+    if "worlds" in doc.get("curriculum", {}) and "shield" not in doc["curriculum"]:
+        cur.shield = ("off",) * len(cur.worlds)
     mlp = _section(source, "mlp", MLPConfig, doc.get("mlp", {}))
     sac.profile = run.profile
     if len(cur.max_episodes_per_stage) != len(cur.worlds):
         raise ConfigError(f"{source}: key 'curriculum.max_episodes_per_stage': expected {len(cur.worlds)} entries "
                           f"(one per world), got {len(cur.max_episodes_per_stage)}")
-    if len(cur.leader_speed_match) != len(cur.worlds):
-        raise ConfigError(f"{source}: key 'curriculum.leader_speed_match': expected {len(cur.worlds)} entries "
-                          f"(one per world), got {len(cur.leader_speed_match)}")
+    for key in ("leader_speed_match", "shield"):
+        if len(getattr(cur, key)) != len(cur.worlds):
+            raise ConfigError(f"{source}: key 'curriculum.{key}': expected {len(cur.worlds)} entries "
+                              f"(one per world), got {len(getattr(cur, key))}")
     if run.algorithm in SINGLE_WORLD and len(cur.worlds) != 1:
         raise ConfigError(f"{source}: key 'curriculum.worlds': run.algorithm = {run.algorithm!r} trains on one world "
                           f"(no curriculum), got {list(cur.worlds)}")
     if run.after_curriculum == "continue" and run.max_updates == 0:
         raise ConfigError(f"{source}: key 'run.after_curriculum': \"continue\" trains to run.max_updates, which is 0 (no cap)")
-    if run.shield_replay == "proposed" and not run.shield:
-        raise ConfigError(f"{source}: key 'run.shield_replay': \"proposed\" learns from the filter's corrections, "
-                          "which needs run.shield = true")
     return TrainConfig(run, sac, cur, source, mlp)
+
+
+def refuse_idle_keys(cfg: TrainConfig, written: dict, source: str) -> None:
+    """Refuse settings written in `written` ({table: {key: value}}: a file, or --set overrides) that nothing reads
+    in `cfg`: a shield setting no stage uses, selection settings with the selection off."""
+    run_doc, shield = written.get("run", {}), cfg.curriculum.shield
+    readers = {"shield_d_safe": ("flown", "proposed"), "shield_penalty_leader": ("proposed",),
+               "shield_penalty_follower": ("proposed",)}
+    for key, modes in readers.items():
+        if key in run_doc and not any(s in modes for s in shield):
+            raise ConfigError(f"{source}: key 'run.{key}' has no effect: no stage of curriculum.shield is "
+                              f"{' or '.join(repr(m) for m in modes)} (got {list(shield)})")
+    if cfg.run.select_every_updates == 0:
+        idle = sorted(k for k in ("select_episodes", "select_seed") if k in run_doc)
+        if idle:
+            raise ConfigError(f"{source}: key 'run.{idle[0]}' has no effect: run.select_every_updates is 0 (no selection)")
 
 
 def check_method_keys(algorithm: str, doc: dict, source: str) -> None:
@@ -181,4 +198,5 @@ def load_train_config(path: str | Path) -> TrainConfig:
     doc = read_toml(path, "training config not found")
     cfg = build_train_config(doc, str(path))
     check_method_keys(cfg.run.algorithm, doc, str(path))
+    refuse_idle_keys(cfg, doc, str(path))
     return cfg

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 from policies.curves import SNAPSHOT_SCORES, load_snapshot_scores
-from policies.evaluate import evaluate, load_policy
+from policies.selection import score_snapshot
 
 
 def scored(run: Path) -> set[str]:
@@ -30,11 +30,7 @@ def score_newest(run: Path, world: str, episodes: int, seed: int) -> dict | None
     if not fresh:
         return None
     snap = fresh[-1]
-    summary, _ = evaluate(load_policy(snap), world, episodes, seed, progress=False, record_slots=0)
-    row = {"snapshot": snap.name, "updates": int(snap.stem.split("_u")[1]), "world": world, "seed": seed,
-           "episodes": episodes, "sr": summary["sr"], "fkr": round(summary["fkr"], 4),
-           "causes": summary["collisions_by_cause"],
-           "min_sep_median": round(summary["min_separation"]["median"], 2), "time": time.strftime("%H:%M:%S")}
+    row = score_snapshot(snap, world, episodes, seed)
     with open(run / SNAPSHOT_SCORES, "a") as fh:
         fh.write(json.dumps(row) + "\n")
     return row

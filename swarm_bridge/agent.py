@@ -34,7 +34,8 @@ from swarm_bridge.bus import Bus
 from swarm_bridge.config import check_agent
 from swarm_bridge.link import LinkError, MavLink, SigningConfig
 from swarm_bridge.mavlink_dialect import mavlink, result_name
-from swarm_bridge.payload import (FLAG_HOLDING, FLAG_NO_MISSION, FLAG_POLICY, FLAG_SENSOR_STALE, Mission, ObsSample)
+from swarm_bridge.payload import (FLAG_HOLDING, FLAG_NO_MISSION, FLAG_POLICY, FLAG_SENSOR_STALE, FLAG_UTC_CLOCK, Mission,
+                                  ObsSample)
 from swarm_bridge.policy import OnboardPolicy, follower_z, leader_z
 from swarm_bridge.safety import InterventionStats, SafetyParams, filter_actions
 from swarm_bridge.setpoints import ActionRefused, to_setpoint
@@ -121,7 +122,8 @@ class Agent:
         self.link.on_reboot = self._on_fc_reboot
         self.bus = Bus(cfg.swarm, cfg.uav_id, self.policy.dim, vehicle_clock=lambda: self.link.state.t_ms,
                        listen=cfg.zenoh_listen, connect=cfg.zenoh_connect, multicast=cfg.zenoh_multicast,
-                       on_mission=self._on_mission_thread, auth=self.auth, config_file=cfg.zenoh_config)
+                       on_mission=self._on_mission_thread, auth=self.auth, config_file=cfg.zenoh_config,
+                       utc_clock=self.link.state.utc_ms)
         self.leader_id = self.auth.roster.leader_id if self.auth is not None else None
         self.fc_reboot_reason: str | None = None
         self._status_sent = -math.inf
@@ -449,7 +451,10 @@ class Agent:
             self.link.send_setpoint(sp)
             self._prestream_sent += 1
         if z is not None and on_bus and self.fc_reboot_reason is None:  # a new boot's position misleads teammates
-            self.bus.publish_obs(ObsSample(self.cfg.uav_id, self.role, self.seq, int(now), z.astype(np.float32), flags))
+            utc = st.utc_ms()  # with GPS time the stamp is UNIX time, so receivers read the whole transit
+            stamp = int(now) if utc is None else int(utc) & 0xFFFFFFFF
+            flags |= 0 if utc is None else FLAG_UTC_CLOCK
+            self.bus.publish_obs(ObsSample(self.cfg.uav_id, self.role, self.seq, stamp, z.astype(np.float32), flags))
         self._publish_status(periodic=True)
 
     def _act(self, z, leader, now: float, arrived: float) -> None:

@@ -26,8 +26,8 @@ import zenoh
 
 from sim.contract import LEADER
 from swarm_bridge.auth import AuthError, BusAuth, Verifier
-from swarm_bridge.payload import Mission, ObsSample, PayloadError, decode_mission, decode_obs, encode_obs, encode_status
-from swarm_bridge.transit import LatenessTracker
+from swarm_bridge.payload import FLAG_UTC_CLOCK, Mission, ObsSample, PayloadError, decode_mission, decode_obs, encode_obs, encode_status
+from swarm_bridge.transit import LatenessTracker, utc_transit_ms
 
 log = logging.getLogger("swarm_bridge.bus")
 SEQ_RESTART_WINDOW = 1000  # a seq this far below the last one is a restarted sender, not a late duplicate
@@ -134,9 +134,12 @@ class Bus:
     def __init__(self, swarm: str, uav_id: int, obs_dim: int, vehicle_clock: Callable[[], float | None],
                  listen: Iterable[str] = (), connect: Iterable[str] = (), multicast: bool = False,
                  on_mission: Callable[[Mission], None] | None = None, auth: BusAuth | None = None,
-                 config_file: str | Path | None = None):
+                 config_file: str | Path | None = None, utc_clock: Callable[[], float | None] | None = None):
         self.swarm, self.uav_id, self.obs_dim = swarm, uav_id, obs_dim
         self.vehicle_clock = vehicle_clock
+        # the vehicle clock as UNIX (GPS) time in ms, None while unknown: with it, a sample stamped in UNIX time
+        # (FLAG_UTC_CLOCK) gives its transit directly, constant latency included
+        self.utc_clock = utc_clock or (lambda: None)
         self._lateness, self._lateness_lock = LatenessTracker(), threading.Lock()
         self.listen, self.connect, self.multicast = list(listen), list(connect), multicast
         self.config_file = config_file
@@ -220,8 +223,13 @@ class Bus:
             self._drop("out_of_order")  # unsigned only: signed samples are ordered by their counter
             return
         arrived = self.vehicle_clock()
+        utc_now = self.utc_clock() if s.flags & FLAG_UTC_CLOCK else None
         with self._lateness_lock:  # Zenoh may call back on several threads
-            late = self._lateness.observe(sender, arrived, s.t_ms)
+            if utc_now is not None and arrived is not None:
+                late = utc_transit_ms(utc_now, s.t_ms)  # both clocks GPS time: the whole transit, measured
+                self._lateness.forget(sender)  # its boot-clock minima (if it had no GPS time before) no longer apply
+            else:
+                late = self._lateness.observe(sender, arrived, s.t_ms)
         self.teammates[sender] = Teammate(s, arrived, late)  # one reference swap: readers see old or new
         self._counts.accept()
 

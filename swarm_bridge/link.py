@@ -28,6 +28,7 @@ ONBOARD_COMPONENT = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 HANDLERS = {"HEARTBEAT": "on_heartbeat", "SYS_STATUS": "on_sys_status", "EXTENDED_SYS_STATE": "on_extended_sys_state",
             "LOCAL_POSITION_NED": "on_local_position", "ATTITUDE": "on_attitude",
             "GLOBAL_POSITION_INT": "on_global_position", "OBSTACLE_DISTANCE": "on_obstacle_distance",
+            "SYSTEM_TIME": "on_system_time",
             "DISTANCE_SENSOR": "on_distance_sensor"}
 MAX_MESSAGES_PER_WAKE = 512  # a flood cannot starve the loop
 
@@ -208,6 +209,7 @@ class MavLink:
         reboot = self.boot.observe(kind, msg)
         if reboot is not None:
             self.counters.reboots += 1
+            self.state.utc_offset_ms = None  # the boot clock restarted: the next SYSTEM_TIME maps it again
             if self.on_reboot is not None:
                 self.on_reboot(reboot)
         handler = HANDLERS.get(kind)

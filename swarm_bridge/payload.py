@@ -25,6 +25,7 @@ FLAG_POLICY = 1  # the sender's policy is flying its vehicle
 FLAG_HOLDING = 2  # the sender holds (mission over, failsafe)
 FLAG_SENSOR_STALE = 4  # no fresh proximity reading: obstacle components say "nothing in range"
 FLAG_NO_MISSION = 8  # leader without a mission yet: goal components are zero
+FLAG_UTC_CLOCK = 16  # t_ms is the sender's UNIX time in ms (GPS time, from SYSTEM_TIME) modulo 2^32, not its boot clock
 
 MISSION_VERSION = 1
 MISSION_STATES = ("pending", "active", "end")

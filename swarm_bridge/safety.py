@@ -42,11 +42,13 @@ over the sample's age), not by proof."""
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from sim.config_schema import Number, Spec
+from sim.config_schema import ConfigError, Number, Spec, check_table, read_toml
 from sim.contract import (
     COLLISION_RADIUS, DT, FOLLOWER, FOLLOWER_LIMITS, LEADER, LEADER_LIMITS, SENSOR_RANGE, limit_arrays, scale_action,
     unscale_action,
@@ -71,6 +73,7 @@ class SafetyParams:
     share: float = 0.5  # our part of a teammate pair's condition (the teammate takes the rest)
     trust_age_s: float = 0.3  # s, a teammate heard less recently may have lost its filter: we take it all
     buffer: float = 1.0  # m, added to every keep-out radius: a pair riding the boundary dips by up to this between ticks
+    right_of_way_deg: float = 0.0  # deg, each teammate is seen this much further to our left, so both dodge right (0: off)
 
     def validate(self, where: str = "safety settings") -> None:
         """Raise ConfigError (a ValueError) naming the first setting out of SAFETY_SCHEMA's range."""
@@ -84,7 +87,46 @@ SAFETY_SCHEMA: dict[str, Spec] = {
     "obstacle_radius": Number(0.0, 500.0, unit="m"), "gamma": Number(0.01, 100.0, unit="1/s"),
     "horizon_s": Number(0.1, 60.0, unit="s"), "max_age_s": Number(0.0, 60.0, unit="s"), "share": Number(0.05, 1.0),
     "trust_age_s": Number(0.0, 60.0, unit="s"), "buffer": Number(0.0, 20.0, unit="m"),
+    "right_of_way_deg": Number(0.0, 45.0, unit="deg"),
 }
+
+
+def load_safety_config(path: str | Path) -> SafetyParams:
+    """The filter settings of a TOML file's [safety] table (the agent config's, `enabled` aside: whoever reads this
+    file turns the filter on or off itself), validated; what swarm-eval and swarm-sitl --safety-config take, so the
+    simulator and every agent of a SITL run fly the same filter."""
+    p = Path(path)
+    doc = read_toml(p)
+    if not isinstance(doc.get("safety"), dict):
+        raise ConfigError(f"{p}: needs a [safety] table")
+    if "enabled" in doc["safety"]:
+        raise ConfigError(f"{p}: key 'safety.enabled' has no effect here: --safety on|off turns the filter on or off")
+    return SafetyParams(**check_table(SAFETY_SCHEMA, doc["safety"], str(p), prefix="safety."))
+
+
+def add_filter_flags(parser: Any, default: str, where: str) -> None:
+    """--safety on|off and --safety-config TOML, the same two flags on swarm-eval and swarm-sitl, so the simulator and
+    a SITL run fly the same filter from the same file."""
+    parser.add_argument("--safety", choices=("on", "off"), default=default,
+                        help=f"the separation filter on {where} (default {default})")
+    parser.add_argument("--safety-config", metavar="TOML",
+                        help="with --safety on: the filter settings of this file's [safety] table (an agent config), "
+                             "else the defaults")
+
+
+def filter_from_flags(args: Any) -> SafetyParams | None:
+    """The filter a command flies from its --safety / --safety-config flags (add_filter_flags): None when off, the
+    file's settings or the defaults when on. A --safety-config with the filter off is refused (ConfigError)."""
+    if args.safety != "on":
+        if args.safety_config is not None:
+            raise ConfigError("--safety-config has no effect without --safety on")
+        return None
+    return load_safety_config(args.safety_config) if args.safety_config else SafetyParams()
+
+
+def safety_toml(params: SafetyParams) -> str:
+    """An agent config (empty [agent], full [safety]) that gives an agent these filter settings (swarm-agent --config)."""
+    return "[agent]\n\n[safety]\n" + "".join(f"{k} = {float(getattr(params, k))!r}\n" for k in SAFETY_SCHEMA)
 
 
 @dataclass
@@ -103,7 +145,7 @@ def velocity(state: np.ndarray) -> np.ndarray:
 
 
 def _barrier_rows(own: np.ndarray, other_pos: np.ndarray, other_vel: np.ndarray, radius: np.ndarray,
-                  share: np.ndarray, valid: np.ndarray, p: SafetyParams):
+                  share: np.ndarray, valid: np.ndarray, p: SafetyParams, bias_rad: float = 0.0):
     """Half-planes a . (u, omega) >= b, one per neighbour: own (N, 4), other_pos / other_vel (N, K, 2),
     radius / share (N, K), valid (N, K). Returns a (N, K, 2), b (N, K), active (N, K); inactive
     rows read 0 >= -1."""
@@ -111,6 +153,9 @@ def _barrier_rows(own: np.ndarray, other_pos: np.ndarray, other_vel: np.ndarray,
     e = np.stack([np.cos(psi), np.sin(psi)], axis=-1)  # (N, 1, 2)
     n = np.stack([-np.sin(psi), np.cos(psi)], axis=-1)
     pr = other_pos - own[:, None, :2]  # (N, K, 2) neighbour relative to us
+    if bias_rad:  # the right-of-way rule: the neighbour seen rotated to our left, so the cheaper dodge is to the right
+        c_, s_ = np.cos(bias_rad), np.sin(bias_rad)
+        pr = np.stack([c_ * pr[..., 0] - s_ * pr[..., 1], s_ * pr[..., 0] + c_ * pr[..., 1]], axis=-1)
     q = other_vel - velocity(own)[:, None]
     dist = np.hypot(pr[..., 0], pr[..., 1])
     speed = np.hypot(q[..., 0], q[..., 1])
@@ -195,7 +240,7 @@ def filter_actions(own: np.ndarray, action: np.ndarray, roles: np.ndarray,
     if mate_roles is not None:
         follower_vs_leader = (roles == FOLLOWER)[:, None] & (np.asarray(mate_roles).reshape(N, -1) == LEADER)
         share = np.where(follower_vs_leader, 1.0, share)
-    rows = [_barrier_rows(own, m_pos, m_vel, p.d_safe + drift, share, m_ok, p)]
+    rows = [_barrier_rows(own, m_pos, m_vel, p.d_safe + drift, share, m_ok, p, np.radians(p.right_of_way_deg))]
     if obstacles.shape[1]:
         rows.append(_barrier_rows(own, obstacles, np.zeros_like(obstacles), np.full(o_ok.shape, p.obstacle_radius + p.margin),
                                   np.ones(o_ok.shape), o_ok, p))
@@ -292,15 +337,14 @@ def filter_world_normalised(world, actions: np.ndarray, params: SafetyParams | N
 
 @dataclass
 class InterventionStats:
-    """Running counts of one filter's work: ticks, interventions, infeasible ticks, change sizes."""
+    """Running counts of one filter's work: ticks, interventions, infeasible ticks, and the sum and the largest of
+    the changes it made, per action component ([du, domega], physical units)."""
 
     ticks: int = 0
     interventions: int = 0
     infeasible: int = 0
-    sum_du: float = 0.0
-    sum_domega: float = 0.0
-    max_du: float = 0.0
-    max_domega: float = 0.0
+    change_sum: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    change_max: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
     def add(self, before: np.ndarray, result: FilterResult, counted: np.ndarray | None = None) -> None:
         """Count one tick of `result` (any batch shape); `counted` (same shape, bool) limits it to live vehicles."""
@@ -311,15 +355,13 @@ class InterventionStats:
         if hit.any():
             d = np.abs(result.action.reshape(-1, 2)[hit] - np.asarray(before, dtype=np.float64).reshape(-1, 2)[hit])
             self.interventions += int(hit.sum())
-            self.sum_du += float(d[:, 0].sum())
-            self.sum_domega += float(d[:, 1].sum())
-            self.max_du = max(self.max_du, float(d[:, 0].max()))
-            self.max_domega = max(self.max_domega, float(d[:, 1].max()))
+            self.change_sum += d.sum(axis=0)
+            self.change_max = np.maximum(self.change_max, d.max(axis=0))
         self.infeasible += int((~result.feasible.reshape(-1) & live).sum())
 
     def summary(self) -> dict[str, float | int]:
-        n = max(self.interventions, 1)
+        mean = self.change_sum / max(self.interventions, 1)
         return {"ticks": self.ticks, "interventions": self.interventions,
                 "intervention_rate": self.interventions / self.ticks if self.ticks else 0.0,
-                "infeasible": self.infeasible, "mean_du": self.sum_du / n, "mean_domega": self.sum_domega / n,
-                "max_du": self.max_du, "max_domega": self.max_domega}
+                "infeasible": self.infeasible, "mean_du": float(mean[0]), "mean_domega": float(mean[1]),
+                "max_du": float(self.change_max[0]), "max_domega": float(self.change_max[1])}

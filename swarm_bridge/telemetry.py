@@ -21,6 +21,9 @@ from swarm_bridge.modes import AutopilotFamily, family_for
 ARMABLE_SENSORS = mavlink.MAV_SYS_STATUS_PREARM_CHECK | mavlink.MAV_SYS_STATUS_SENSOR_GPS
 
 
+UTC_VALID_AFTER_US = 1_577_836_800_000_000  # 2020-01-01T00:00:00Z: an earlier UNIX time is an unset clock
+
+
 @dataclass
 class ProximityReading:
     """Nearest obstacle return: range m, bearing rad CCW from the heading, and when (vehicle ms)."""
@@ -50,6 +53,7 @@ class VehicleState:
     velocity_ne: tuple[float, float] = (math.nan, math.nan)  # horizontal velocity m/s, NED north and east
     psi: float = math.nan  # heading rad, CCW from east
     t_ms: float | None = None  # time_boot_ms of the latest LOCAL_POSITION_NED: the vehicle clock
+    utc_offset_ms: float | None = None  # UNIX time minus the vehicle clock, from SYSTEM_TIME once GPS time is set
     attitude_t_ms: float | None = None
     home_amsl: float | None = None  # m, from GLOBAL_POSITION_INT
     proximity: ProximityReading = field(default_factory=ProximityReading)
@@ -106,6 +110,18 @@ class VehicleState:
     def on_attitude(self, m) -> None:
         self.psi = float(wrap_angle(math.pi / 2 - m.yaw))
         self.attitude_t_ms = float(m.time_boot_ms)
+
+    def utc_ms(self) -> float | None:
+        """The vehicle clock now as UNIX time in ms (GPS time), or None before SYSTEM_TIME has given a valid one."""
+        if self.t_ms is None or self.utc_offset_ms is None:
+            return None
+        return self.t_ms + self.utc_offset_ms
+
+    def on_system_time(self, m) -> None:
+        """SYSTEM_TIME samples UNIX time and the boot clock at one instant; a UNIX time before 2020 is a clock that
+        GPS has not set yet (PX4 sends 0, or its RTC's default, until it has a fix) and is not used."""
+        if m.time_unix_usec >= UTC_VALID_AFTER_US:
+            self.utc_offset_ms = m.time_unix_usec / 1000.0 - float(m.time_boot_ms)
 
     def on_global_position(self, m) -> None:
         self.home_amsl = (m.alt - m.relative_alt) / 1000.0

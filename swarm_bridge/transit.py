@@ -9,13 +9,16 @@ congested link, a sender that stalled between reading its state and publishing i
 sample's age, so the staleness failsafe and the separation filter's uncertainty see how old the state really is.
 
 What this cannot see: the quickest delivery's own transit (a constant base latency is invisible without a shared
-clock); and clock drift between two vehicles is absorbed only through the window (a few ppm: negligible). A
+clock; when both vehicles have GPS time, the sample is stamped in it instead and `utc_transit_ms` reads the whole
+transit); and clock drift between two vehicles is absorbed only through the window (a few ppm: negligible). A
 sender that restarts its clock (reboot) makes its samples look late until its old minimum leaves the window:
 for up to WINDOW_MS it is masked, which is the safe side."""
 
 from __future__ import annotations
 
 from collections import deque
+
+WRAP = 2**32  # the bus header's t_ms is a u32
 
 WINDOW_MS = 5000.0  # receiver's vehicle time over which the quickest delivery is remembered
 
@@ -46,3 +49,13 @@ class LatenessTracker:
 
     def forget(self, sender: int) -> None:
         self._mins.pop(sender, None)
+
+
+def utc_transit_ms(receiver_utc_ms: float, stamp_utc_ms: int) -> float:
+    """Transit time of a sample stamped with the sender's UNIX time in ms modulo 2^32 (FLAG_UTC_CLOCK), read on the
+    receiver's UNIX time: the wrapped difference, >= 0 (a stamp ahead of the receiver's clock is clock error, and
+    reads as no delay: the same as without a shared clock)."""
+    d = (receiver_utc_ms - float(stamp_utc_ms)) % WRAP
+    if d >= WRAP / 2:  # the stamp is ahead of us
+        return 0.0
+    return d

@@ -18,7 +18,7 @@ from swarm_bridge.agent import Agent, AgentConfig, State
 from swarm_bridge.auth import BusAuth
 from swarm_bridge.bus import obs_key
 from swarm_bridge.keys import GROUND_ID, make_key_dir
-from swarm_bridge.payload import HEADER, MAGIC, Mission
+from swarm_bridge.payload import FLAG_UTC_CLOCK, HEADER, MAGIC, Mission
 from swarm_bridge.sitl.ground_station import GroundStation
 
 POLICY = Path(__file__).parent / "data" / "policy_smoke"
@@ -131,6 +131,13 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
         assert set(a.bus.teammates) == {b.cfg.uav_id for b in s.agents} - {a.cfg.uav_id}
         assert a.status()["signed_bus"] and a.bus.counters()["dropped"] == {}, a.bus.counters()
     assert set(s.gs.status) == {a.cfg.uav_id for a in s.agents}
+    # every agent has the emulator's GPS time from SYSTEM_TIME and stamps its samples in it, so each teammate sample's
+    # age counts its whole transit (docs/bus.md, Staleness): here in one process, a few milliseconds at most
+    for a in s.agents:
+        assert a.link.state.utc_offset_ms == pytest.approx(emu.utc_epoch_us / 1000.0, abs=1.0)
+        for tm in a.bus.teammates.values():
+            assert tm.sample.flags & FLAG_UTC_CLOCK
+            assert 0.0 <= tm.late_ms < 500.0, tm.late_ms
 
     s.gs.publish(Mission(2, "end", s.goal))
     await s.wait(lambda: all(a.state == State.HOLDING for a in s.agents), 30, "HOLDING")

@@ -85,8 +85,12 @@ def test_main_command_scores_plots_and_leaves_nothing_behind(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_stops_every_child_and_frees_the_hub(tmp_path, sig):
+    """Also: --safety-config reaches every agent, as the agent config it is started with."""
     out = tmp_path / "sitl"
-    p = subprocess.Popen(CMD + ["--world", "world2", "--episodes", "3", "--speed", "2", "--out", str(out)],
+    filt = tmp_path / "filter.toml"
+    filt.write_text("[safety]\nright_of_way_deg = 5.0\n")
+    p = subprocess.Popen(CMD + ["--world", "world2", "--episodes", "3", "--speed", "2", "--out", str(out),
+                                "--safety-config", str(filt)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         hub_line = p.stdout.readline()
@@ -101,6 +105,11 @@ def test_interrupt_stops_every_child_and_frees_the_hub(tmp_path, sig):
             time.sleep(0.2)
         else:
             pytest.fail(f"swarm never flew: {kids}")
+        agents = [k for k in kids if b"swarm_bridge.cli" in Path(f"/proc/{k}/cmdline").read_bytes()]
+        assert len(agents) == 3
+        for k in agents:
+            argv = Path(f"/proc/{k}/cmdline").read_bytes().split(b"\0")
+            assert Path(argv[argv.index(b"--config") + 1].decode()).read_text().count("right_of_way_deg = 5.0") == 1
         p.send_signal(sig)
         assert p.wait(30) == 130
     finally:

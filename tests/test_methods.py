@@ -332,6 +332,30 @@ def test_compare_refuses_a_run_of_another_method_or_an_unfinished_one(runs, tmp_
     assert compare.discover(tmp_path / "u", "maddpg", allow_incomplete=True)["1"]["complete"] is False
 
 
+def test_a_sealed_run_is_discovered_as_its_checkpoint_was(runs, tmp_path):
+    """scripts/seal_run.sh keeps the exported policy and episodes.csv of a finished run; the comparison reads the
+    same budget, counters and algorithm from it as from the checkpoint, and scores its ONNX policy. A policy
+    exported from anything but the final checkpoint is no sealed run."""
+    import subprocess
+
+    base, _ = runs
+    dest = tmp_path / "kept" / "masac" / "seed1"
+    r = subprocess.run(["bash", str(ROOT / "scripts" / "seal_run.sh"), str(base / "masac" / "seed1"), str(dest)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert not (dest / "checkpoint.pt").exists() and (dest / "episodes.csv").is_file()
+    sealed, live = compare.discover(tmp_path / "kept", "masac")["1"], compare.discover(base, "masac")["1"]
+    for key in ("algorithm", "updates", "transitions", "episodes", "max_updates", "complete", "run_seed", "curriculum_complete"):
+        assert sealed[key] == live[key], key
+    assert sealed["sealed"] and not live["sealed"] and sealed["kind"] == "onnx"
+    assert compare.final_training_reward(dest) == compare.final_training_reward(base / "masac" / "seed1")
+    manifest = json.loads((dest / "policy" / "manifest.json").read_text())
+    manifest["training"]["checkpoint"] = "runs/x/snaps/policy_u0000012.pt"
+    (dest / "policy" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="not a run's final checkpoint.pt"):
+        compare.discover(tmp_path / "kept", "masac")
+
+
 def _doc(means: dict[str, dict[str, dict[str, float]]], worlds: list[str], runs: dict | None = None) -> dict:
     agg = {m: {w: {k: {"mean": v, "std": 0.0, "n": 3, "ci95": [v, v]} for k, v in means[m][w].items()} for w in worlds} for m in means}
     return {"aggregate": agg, "settings": {"worlds": worlds}, "runs": runs or {}}

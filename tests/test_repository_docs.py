@@ -116,3 +116,37 @@ def test_license_is_the_apache_text_pyproject_declares():
     for phrase in ("Apache License", "Version 2.0, January 2004", "TERMS AND CONDITIONS FOR USE, REPRODUCTION, AND DISTRIBUTION",
                    "END OF TERMS AND CONDITIONS"):
         assert phrase in text
+
+
+def _imports(package: str) -> dict[str, set[str]]:
+    """{module file: every module it imports, at the top or inside a function} for the .py files of a package."""
+    import ast
+
+    out: dict[str, set[str]] = {}
+    for path in (ROOT / package).rglob("*.py"):
+        names: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names.update(a.name for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module)
+        out[str(path.relative_to(ROOT))] = names
+    return out
+
+
+def test_imports_point_the_way_the_architecture_page_says():
+    """docs/architecture.md: sim imports neither policies nor swarm_bridge nor torch; swarm_bridge never policies or
+    torch, and its onboard modules never the SITL harness; of swarm_bridge, policies imports only the filter."""
+    def top(name: str) -> str:
+        return name.split(".")[0]
+
+    wrong = []
+    for f, names in _imports("sim").items():
+        wrong += [(f, n) for n in names if top(n) in ("policies", "swarm_bridge", "torch")]
+    for f, names in _imports("swarm_bridge").items():
+        wrong += [(f, n) for n in names if top(n) in ("policies", "torch")]
+        if "/sitl/" not in f:
+            wrong += [(f, n) for n in names if n.startswith("swarm_bridge.sitl")]
+    for f, names in _imports("policies").items():
+        wrong += [(f, n) for n in names if top(n) == "swarm_bridge" and n != "swarm_bridge.safety"]
+    assert not wrong, wrong

@@ -130,6 +130,35 @@ def test_obstacle_dead_ahead_is_avoided_with_its_margin():
     assert closest >= p.obstacle_radius + 0.5 * p.margin
 
 
+@pytest.mark.parametrize("offset", [2.0, 0.0, -2.0])
+def test_right_of_way_turns_both_vehicles_of_a_head_on_pair_right(offset):
+    """right_of_way_deg > 0: whichever side the teammate is offset to, both vehicles of a head-on pair
+    dodge to their own right (omega < 0), as the rule of the air has it; without it the side follows
+    the offset (both left when the teammate is a little to our right), and the pair still keeps d_safe."""
+    a, b = np.array([300.0, 300.0, 25.0, 0.0]), np.array([330.0, 300.0 + offset, 25.0, np.pi])
+
+    def dodge(params):
+        def one(own, mate):
+            return filter_actions(own[None], np.zeros((1, 2)), np.array([FOLLOWER]), mate[None, None], np.zeros((1, 1)),
+                                  np.ones((1, 1), bool), np.zeros((1, 0, 2)), np.zeros((1, 0), bool), params).action[0, 1]
+        return one(a, b), one(b, a)
+
+    assert all(w < 0 for w in dodge(SafetyParams(right_of_way_deg=5.0)))
+    if offset < 0:
+        assert all(w > 0 for w in dodge(SafetyParams()))
+    straight = lambda e: actions(e, [[0.0, 0.0], [0.0, 0.0]])  # noqa: E731
+    env = scene("world1", [a.copy(), b.copy()])
+    closest = np.inf
+    for _ in range(80):
+        act = straight(env)
+        res = filter_swarm(env.leader, env.followers, env.follower_mask, act, env.obstacles, env.obstacle_mask,
+                           SafetyParams(right_of_way_deg=5.0))
+        prev = env.leader[0, :2].copy(), env.followers[0, 0, :2].copy()
+        env.step(unscale_action(res.action, env.roles))
+        closest = min(closest, float(closest_approach(prev[0], env.leader[0, :2], prev[1], env.followers[0, 0, :2])))
+    assert closest >= D_SAFE
+
+
 def test_actions_are_bit_equal_when_nobody_is_in_reach():
     rng = np.random.default_rng(0)
     E, F = 64, 5

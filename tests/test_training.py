@@ -293,14 +293,14 @@ def test_snapshot_scores_plot_and_missing_scores_error(tmp_path):
 
 
 def test_shielded_training_flies_and_stores_the_filtered_action(tmp_path):
-    """run.shield: what the world steps and what the replay stores is the action after the onboard
+    """A "flown" shield stage: what the world steps and what the replay stores is the action after the onboard
     separation filter, here on a world whose followers start stacked on the leader (the filter must act)."""
     from policies.train import Trainer
     from sim.contract import scale_action, unscale_action
     from swarm_bridge.safety import filter_swarm
 
     cfg = load_train_config(str(ROOT / "configs" / "train" / "acmasac_finetune_shield.toml"))
-    assert cfg.run.shield
+    assert cfg.curriculum.shield == ("flown",)
     cfg.run.num_envs = 4
     trainer = Trainer(cfg, tmp_path / "run")
     env = trainer.env
@@ -315,14 +315,14 @@ def test_shielded_training_flies_and_stores_the_filtered_action(tmp_path):
 
 
 def test_proposed_shield_replay_stores_the_policy_action_and_penalises_the_correction(tmp_path):
-    """run.shield_replay = "proposed": the world flies the filtered action, the replay stores the policy's own, and its
+    """A "proposed" shield stage: the world flies the filtered action, the replay stores the policy's own, and its
     rewards are the world's less coef x |proposed - flown| per vehicle (so a correction the filter had to make costs
     the policy); vehicles the filter left alone pay nothing. Checked on the real replay after one real step, with the
     followers stacked 4 m from the leader so that the filter acts."""
     from policies.train import Trainer
 
     cfg = load_train_config(str(ROOT / "configs" / "train" / "acmasac_shield_penalty.toml"))
-    assert cfg.run.shield and cfg.run.shield_replay == "proposed"
+    assert set(cfg.curriculum.shield) == {"proposed"}
     cfg.run.num_envs, cfg.run.warmup_transitions = 4, 0
     trainer = Trainer(cfg, tmp_path / "run")
     env = trainer.env
@@ -337,8 +337,8 @@ def test_proposed_shield_replay_stores_the_policy_action_and_penalises_the_corre
     assert np.allclose(pen_l, cfg.run.shield_penalty_leader * change[:, 0])
     assert np.allclose(pen_f, cfg.run.shield_penalty_follower * change[:, 1:] * fm)
     assert (pen_f[change[:, 1:] == 0] == 0).all() and pen_f.max() > 0
-    # the default, "flown": what is stored is what flew, and nothing is penalised
-    cfg.run.shield_replay = "flown"
+    # a "flown" stage: what is stored is what flew, and nothing is penalised
+    cfg.curriculum.shield = ("flown",) * 5
     flown2, learnt2 = Trainer(cfg, tmp_path / "run2")._behaviour(zl, zf, fm)
     assert flown2 is learnt2
     assert not np.any(trainer._shield_penalty(flown2, learnt2, fm)[1])
@@ -372,13 +372,58 @@ def test_the_stage_world_takes_the_curriculum_speed_match_and_scores_like_the_ol
         build_train_config({"curriculum": {"leader_speed_match": ["sum", "sum", "sum", "mean", "median"]}}, "t.toml")
 
 
-def test_proposed_shield_replay_without_the_shield_is_refused():
-    """A setting that would be accepted and then ignored is an error that names the key."""
-    from policies.train_config import build_train_config
-    with pytest.raises(ConfigError, match="run.shield_replay"):
-        build_train_config({"run": {"shield_replay": "proposed"}}, "t.toml")
-    with pytest.raises(ConfigError, match="run.shield_replay"):
-        build_train_config({"run": {"shield": True, "shield_replay": "both"}}, "t.toml")
+def test_shield_settings_no_stage_reads_are_refused():
+    """A setting that would be accepted and then ignored is an error that names the key: the shield's d_safe with no
+    shielded stage, its penalties with no "proposed" stage; an unknown mode or a schedule of the wrong length too."""
+    from policies.train_config import build_train_config, refuse_idle_keys
+
+    def written(doc):  # as load_train_config takes a file: built, then what was written checked
+        refuse_idle_keys(build_train_config(doc, "t.toml"), doc, "t.toml")
+        return build_train_config(doc, "t.toml")
+    with pytest.raises(ConfigError, match="run.shield_d_safe.*no stage"):
+        written({"run": {"shield_d_safe": 8.0}})
+    with pytest.raises(ConfigError, match="run.shield_penalty_follower.*no stage"):
+        written({"run": {"shield_penalty_follower": 50.0}, "curriculum": {"shield": ["flown"] * 5}})
+    with pytest.raises(ConfigError, match="curriculum.shield"):
+        build_train_config({"curriculum": {"shield": ["flown", "flown", "flown", "flown", "both"]}}, "t.toml")
+    with pytest.raises(ConfigError, match="curriculum.shield.*expected 5 entries"):
+        build_train_config({"curriculum": {"shield": ["flown"]}}, "t.toml")
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['shield'\] in \[run\]"):  # the old switch is gone
+        build_train_config({"run": {"shield": True}}, "t.toml")
+    ok = written({"run": {"shield_d_safe": 8.0, "shield_penalty_leader": 1.0},
+                  "curriculum": {"shield": ["flown"] * 4 + ["proposed"]}})
+    assert ok.run.shield_d_safe == 8.0 and ok.curriculum.shield[-1] == "proposed"
+
+
+def test_the_shield_schedule_follows_the_stage_and_flies_its_d_safe(tmp_path):
+    """curriculum.shield is read per stage: the staged recipe flies "flown" on stages 1-4, "proposed" on 5 and nothing
+    on 6, and its training filter keeps run.shield_d_safe (8 m), not the flight filter's 5 m."""
+    from policies.train import Trainer
+    from sim.contract import scale_action, unscale_action
+    from swarm_bridge.safety import SafetyParams, filter_swarm
+
+    cfg = load_train_config(str(ROOT / "configs" / "train" / "acmasac_shield_staged.toml"))
+    cfg.run.num_envs, cfg.run.warmup_transitions = 4, 0
+    trainer = Trainer(cfg, tmp_path / "run")
+    modes = []
+    for stage in range(1, 7):
+        trainer.curriculum.stage = stage
+        modes.append(trainer.curriculum.shield)
+    assert modes == ["flown"] * 4 + ["proposed", "off"]
+    trainer.curriculum.stage = 1
+    env = trainer.env
+    env.followers[:, :, :2] = env.leader[:, None, :2] + np.array([7.0, 0.0])  # inside 8 m, outside 5 m
+    env.followers[:, :, 2:] = env.leader[:, None, 2:]
+    act = np.random.default_rng(1).uniform(-1, 1, (4, 1 + env.max_followers, 2)).astype(np.float32)
+    got = trainer._shielded(act)
+
+    def filtered(d_safe: float) -> np.ndarray:
+        return unscale_action(filter_swarm(env.leader, env.followers, env.follower_mask, scale_action(act, env.roles),
+                                           env.obstacles, env.obstacle_mask, SafetyParams(d_safe=d_safe)).action, env.roles)
+    assert np.allclose(got, filtered(8.0), atol=1e-6) and not np.allclose(got, filtered(5.0), atol=1e-6)
+    trainer.curriculum.stage = 6
+    flown, learnt = trainer._behaviour(*trainer.obs)
+    assert flown is learnt  # "off": the policy's action flies and is stored
 
 
 def test_the_recipe_is_the_dataclass_defaults():
@@ -427,12 +472,49 @@ def test_explore_false_flies_the_mean_action(tmp_path):
 
 
 def test_the_shielded_recipe_is_the_recipe_with_the_shield():
-    """configs/train/acmasac_shield.toml differs from the recipe in run.shield alone, acmasac_shield_penalty.toml in
-    run.shield and run.shield_replay."""
+    """configs/train/acmasac_shield.toml and acmasac_shield_penalty.toml differ from the recipe in curriculum.shield
+    alone ("flown", resp. "proposed", on every stage)."""
     base = load_train_config(CONFIG).to_dict()
     shielded = load_train_config(str(ROOT / "configs" / "train" / "acmasac_shield.toml")).to_dict()
     diff = {(t, k) for t in ("run", "sac", "curriculum") for k in base[t] if base[t][k] != shielded[t][k]}
-    assert diff == {("run", "shield")} and shielded["run"]["shield"] is True
+    assert diff == {("curriculum", "shield")} and shielded["curriculum"]["shield"] == ("flown",) * 5
     penalised = load_train_config(str(ROOT / "configs" / "train" / "acmasac_shield_penalty.toml")).to_dict()
     diff = {(t, k) for t in ("run", "sac", "curriculum") for k in base[t] if base[t][k] != penalised[t][k]}
-    assert diff == {("run", "shield"), ("run", "shield_replay")} and penalised["run"]["shield_replay"] == "proposed"
+    assert diff == {("curriculum", "shield")} and penalised["curriculum"]["shield"] == ("proposed",) * 5
+
+
+def test_in_run_selection_scores_on_validation_seeds_keeps_the_best_and_leaves_training_as_it_was(tmp_path):
+    """run.select_every_updates: in the last stage, every N updates the policy is scored on validation seeds and the
+    best kept as best.pt with selection.json naming it. The scoring points are update counts, a resume continues
+    them, and scoring disturbs nothing: the learner at the end is bit-equal to a run without selection."""
+    from policies.selection import score_key
+
+    one_stage = ["--set", 'curriculum.worlds=["world1"]', "--set", "curriculum.max_episodes_per_stage=[100000]"]
+    select = ["--set", "run.select_every_updates=20", "--set", "run.select_episodes=3"]
+
+    def run(out, updates, extra, resume=False):
+        argv = ["--config", CONFIG, "--out", str(out), "--smoke", "--max-updates", str(updates)] + one_stage + extra
+        assert train.main(argv + (["--resume"] if resume else [])) == 0
+        return load(out / train.CHECKPOINT)
+
+    plain = run(tmp_path / "plain", 60, [])
+    run(tmp_path / "sel", 30, select)
+    selected = run(tmp_path / "sel", 60, select, resume=True)
+    a, b = learner_tensors(plain), learner_tensors(selected)
+    assert not [k for k in a if not torch.equal(a[k], b[k])]  # selection left the training untouched
+    assert torch.equal(plain["torch_rng"], selected["torch_rng"]) and plain["np_rng"] == selected["np_rng"]
+    rows = [json.loads(line) for line in (tmp_path / "sel" / "snapshot_scores.jsonl").read_text().splitlines()]
+    assert [r["updates"] for r in rows] == [20, 40, 60]  # the warm-up's first update is update 1; every 20 after
+    assert all(r["seed"] == 1 and r["episodes"] == 3 and r["world"] == "world1" for r in rows)
+    best = max(rows, key=score_key)
+    chosen = json.loads((tmp_path / "sel" / "selection.json").read_text())
+    assert chosen["best"] == best["snapshot"] and chosen["seed"] == 1 and chosen["safety"] == "off"
+    snap = load(tmp_path / "sel" / "snaps" / best["snapshot"])
+    kept = load(tmp_path / "sel" / "best.pt")
+    assert all(torch.equal(kept["learner"]["leader"][k], v) for k, v in snap["learner"]["leader"].items())
+    assert not (tmp_path / "plain" / "best.pt").exists()
+    from policies.train_config import build_train_config, refuse_idle_keys
+    with pytest.raises(ConfigError, match="run.select_episodes.*no effect"):
+        refuse_idle_keys(build_train_config({"run": {"select_episodes": 10}}), {"run": {"select_episodes": 10}}, "t.toml")
+    # the saved config of a run holds every key; a resume reads it without refusing the defaults it holds
+    assert build_train_config({k: v for k, v in plain["config"].items() if k != "source"}).run.select_every_updates == 0

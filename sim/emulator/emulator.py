@@ -258,6 +258,8 @@ class Emulator:
         self.tick = 1.0 / cfg.tick_hz
         self.emu_time = 0.0
         self.boot_wall = time.monotonic()
+        # the GPS time of every vehicle: UNIX time at boot plus the emulated clock (so it runs at the emulator's speed)
+        self.utc_epoch_us = int(time.time() * 1e6)
         self.slipped_s = 0.0
         rates = dict(DEFAULT_RATES)
         rates.update({name: cfg.telemetry_hz for name in FAST_STREAMS})
@@ -381,7 +383,7 @@ class Emulator:
         tilt = (0.0, 0.0) if fleet.tilt is None else (float(fleet.tilt[i, 0]), float(fleet.tilt[i, 1]))
         return Snapshot(self.sessions[i].vehicle, self.state[i], float(self.omega[i]), self.spawn.states[i],
                         self.config.home, int(round(self.emu_time * 1000)),
-                        self.episode.active_obstacles(), fleet.velocity(i, self.state), tilt)
+                        self.episode.active_obstacles(), fleet.velocity(i, self.state), tilt, self.utc_epoch_us)
 
     def vehicle_state(self, i: int) -> dict[str, Any]:
         """Ground truth of vehicle i (index, sysid - 1): world x, y, v, psi, altitude, mode, armed."""

@@ -30,7 +30,7 @@ SENSORS = (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR
 # Default rates in Hz of emulated time; HEARTBEAT is special (1 Hz of wall time, see Emulator).
 FAST_STREAMS = ("ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT")
 DEFAULT_RATES = {"SYS_STATUS": 2.0, "GPS_RAW_INT": 5.0, "EXTENDED_SYS_STATE": 5.0, "OBSTACLE_DISTANCE": 10.0,
-                 "HOME_POSITION": 0.5}
+                 "HOME_POSITION": 0.5, "SYSTEM_TIME": 1.0}
 
 
 @dataclass(frozen=True)
@@ -78,6 +78,7 @@ class Snapshot:
     obstacles: np.ndarray  # (O, 2) active obstacle centres
     velocity: tuple[float, float] | None = None  # world ground velocity when it is not v along psi (multirotor, wind)
     tilt: tuple[float, float] = (0.0, 0.0)  # roll, pitch (rad)
+    utc_epoch_us: int = 0  # UNIX time (us) of the emulated clock's zero: one GPS time shared by every vehicle
 
 
 def _ned(s: Snapshot):
@@ -130,6 +131,12 @@ def gps_raw_int(mav, s: Snapshot):
                                   80, 120, int(round(math.hypot(vn, ve) * 100)), cog, 14)
 
 
+def system_time(mav, s: Snapshot):
+    """SYSTEM_TIME: UNIX time as a GPS receiver sets it (the same for every vehicle) and this vehicle's boot clock,
+    sampled at one instant, so a receiver can map the one onto the other (swarm_bridge: sample ages on the bus)."""
+    return mav.system_time_encode(s.utc_epoch_us + s.boot_ms * 1000, s.boot_ms & 0xFFFFFFFF)
+
+
 def extended_sys_state(mav, s: Snapshot):
     return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, s.vehicle.landed_state)
 
@@ -166,6 +173,7 @@ BUILDERS: dict[str, Callable] = {
     "HEARTBEAT": heartbeat, "SYS_STATUS": sys_status, "ATTITUDE": attitude, "LOCAL_POSITION_NED": local_position_ned,
     "GLOBAL_POSITION_INT": global_position_int, "GPS_RAW_INT": gps_raw_int, "EXTENDED_SYS_STATE": extended_sys_state,
     "HOME_POSITION": home_position, "OBSTACLE_DISTANCE": obstacle_distance, "AUTOPILOT_VERSION": autopilot_version,
+    "SYSTEM_TIME": system_time,
 }
 MESSAGE_ID = {mavlink.mavlink_map[i].msgname: i for i in mavlink.mavlink_map}
 NAME_BY_ID = {MESSAGE_ID[name]: name for name in BUILDERS}  # the messages REQUEST_MESSAGE / intervals can name

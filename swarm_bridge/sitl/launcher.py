@@ -18,15 +18,15 @@ no child process left and no port left bound in every case."""
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
-import select
 import signal
 import socket
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,7 @@ from sim.policy_runtime import OnnxSwarmPolicy
 from sim.seeds import eval_episode_seeds
 from sim.worlds import ConfigError, load_world
 from swarm_bridge.auth import BusAuth
+from swarm_bridge.safety import SafetyParams, add_filter_flags, filter_from_flags, safety_toml
 from swarm_bridge.bus import BusConfigError, zenoh_config
 from swarm_bridge.keys import GROUND_ID, KeyDirError, Roster, load_roster, make_key_dir
 from swarm_bridge.payload import Mission
@@ -90,15 +91,18 @@ class SitlOptions:
     speed: float
     out: Path
     seed: int = 0
-    flavour: str = "px4"
-    setpoint: str = "velocity"
-    telemetry_hz: float = 20.0
-    episode_steps: int | None = None
-    altitude_base: float = 20.0
+    # the emulated vehicles
+    flavour: str = "px4"  # the autopilot the emulator speaks as: "px4" or "ardupilot"
+    telemetry_hz: float = 20.0  # the emulator's fast-stream rate (>= the 10 Hz control tick)
+    episode_steps: int | None = None  # None: the world's
+    altitude_base: float = 20.0  # vehicle i flies at altitude_base + altitude_step * i metres
     altitude_step: float = 2.0
-    ready_timeout_s: float = 90.0
-    leader_lost_s: float = 1.0
-    stale_s: float = 0.5
+    # the agents
+    setpoint: str = "velocity"  # the setpoint kind the agents send: "velocity" or "acceleration"
+    ready_timeout_s: float = 90.0  # how long every agent may take to report ready before the episode fails
+    leader_lost_s: float = 1.0  # the agents' leader-lost bound, s of vehicle time
+    stale_s: float = 0.5  # the agents' teammate staleness bound, s of vehicle time
+    # the run
     plots: bool = True
     quiet: bool = False
     start: str = "spawn"  # "spawn": flying start at the spawn state, as the simulator; "hover": from take-off hover
@@ -107,6 +111,7 @@ class SitlOptions:
     airframe: str = "unicycle"  # emulator --airframe: the unicycle is the kinematics the policy was trained on
     dynamics: tuple[str, ...] = ()  # further emulator flags: --velocity-tau, --wind-* (see emulator_dynamics_argv)
     safety: str = "on"  # the agents' separation filter (swarm-agent --safety)
+    safety_params: SafetyParams = field(default_factory=SafetyParams)  # its settings, given to every agent
     hosts: str = "local"  # "netns": every vehicle and the ground station on a host (namespace) of its own
     net_config: Path | None = None  # the --hosts netns TOML (swarm_bridge.sitl.netsitl.NetConfig)
     tracking_tau: float = 0.0  # s: the agents' velocity-lag compensation (swarm-agent --tracking-tau); 0: none
@@ -181,18 +186,10 @@ class SitlRun:
             argv += ["--start-at-spawn-state"]
         argv += ["--airframe", o.airframe, *o.dynamics]
         emu = self.children.start("emulator", self._emulator_argv(argv), ep_dir / "emulator.log", stdout_pipe=True)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            ready, _, _ = select.select([emu.proc.stdout], [], [], 0.2)
-            if ready:
-                line = emu.proc.stdout.readline()
-                if line:
-                    info = json.loads(line)
-                    if info.get("event") == "ready":
-                        self.ports["mavlink_udp"] += [v["bind_port"] for v in info["vehicles"]]
-                        return emu, info, TruthLog(truth)
-            if not emu.alive():
-                break
+        info = emu.wait_ready(60.0)
+        if info is not None:
+            self.ports["mavlink_udp"] += [v["bind_port"] for v in info["vehicles"]]
+            return emu, info, TruthLog(truth)
         raise EpisodeError(f"emulator did not become ready: {emu.log_tail()}")
 
     def _episode_keys(self, index: int, swarm: str, vehicles: int) -> Path:
@@ -221,9 +218,20 @@ class SitlRun:
                     "--altitude", str(v["altitude"]), "--setpoint", o.setpoint, "--swarm-size", str(n),
                     "--stale-s", str(o.stale_s), "--leader-lost-s", str(o.leader_lost_s), "--safety", o.safety,
                     "--tracking-tau", repr(o.tracking_tau)]
+            if o.safety_params != SafetyParams():  # non-default filter settings reach every agent as its [safety]
+                argv += ["--config", str(self._safety_config_file)]
             agents.append(self.children.start(f"agent{v['sysid']}", self._agent_argv(v, argv),
                                               ep_dir / f"agent{v['sysid']}.log"))
         return agents
+
+    @functools.cached_property
+    def _safety_config_file(self) -> Path:
+        """The agents' config file carrying --safety-config's settings, written once per run into its folder (over any
+        file an earlier run left there)."""
+        path = self.o.out / "agent_safety.toml"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(safety_toml(self.o.safety_params))
+        return path
 
     # ---- where the processes run (swarm_bridge.sitl.netsitl overrides these for --hosts netns) --------------
     def _emulator_argv(self, argv: list[str]) -> list[str]:
@@ -389,7 +397,7 @@ class SitlRun:
         records = [r.record for r in results if r.record is not None]
         doc: dict[str, Any] = summarize(records) if records else {"episodes": 0}
         counts = {k: sum(r.safety.get(k, 0) for r in results) for k in ("ticks", "interventions", "infeasible")}
-        doc["safety"] = {"enabled": o.safety == "on", **counts,
+        doc["safety"] = {"enabled": o.safety == "on", **counts, "params": asdict(o.safety_params),
                          "intervention_rate": counts["interventions"] / counts["ticks"] if counts["ticks"] else 0.0}
         doc.update({"world": self.world.name, "seed": o.seed, "policy": str(o.policy), "profile": self.manifest.profile,
                     "speed": o.speed, "flavour": o.flavour, "setpoint": o.setpoint, "tracking_tau": o.tracking_tau, "mode": "sitl",
@@ -420,34 +428,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=cli_type(EMULATOR_SCHEMA["speed"]), default=5.0, help="emulated seconds per wall second")
     p.add_argument("--out", default="runs/sitl", help="output folder (summary.json, episodes/*/trajectory.png)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed: the same episodes as swarm-eval --seed")
-    p.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4")
-    p.add_argument("--setpoint", choices=("velocity", "acceleration"), default="velocity")
-    p.add_argument("--telemetry-hz", type=float, default=20.0, help="emulator fast-stream rate (>= the 10 Hz tick)")
-    p.add_argument("--episode-steps", type=int, default=None, help="cap the episode length (default: the world's)")
-    p.add_argument("--altitude-base", type=float, default=20.0, help="vehicle i flies at BASE + STEP * i metres")
-    p.add_argument("--altitude-step", type=float, default=2.0)
-    p.add_argument("--leader-lost-s", type=float, default=1.0, help="agents' leader-lost bound (vehicle time)")
-    p.add_argument("--stale-s", type=float, default=0.5, help="agents' teammate staleness bound (vehicle time)")
     p.add_argument("--start", choices=("spawn", "hover"), default="spawn",
                    help="episode start: 'spawn' = flying start at the world's spawn state, speed included, as the simulator "
                         "starts (default); 'hover' = from where take-off left each vehicle, at v_min")
-    d = p.add_argument_group("emulated dynamics (passed to swarm-emulator; docs/emulator.md)")
-    d.add_argument("--airframe", choices=("unicycle", "multirotor"), default="unicycle",
+    v = p.add_argument_group("the emulated vehicles (swarm-emulator; docs/emulator.md)")
+    v.add_argument("--flavour", choices=("px4", "ardupilot"), default="px4", help="the autopilot the emulator speaks as")
+    v.add_argument("--telemetry-hz", type=float, default=20.0, help="emulator fast-stream rate (>= the 10 Hz tick)")
+    v.add_argument("--episode-steps", type=int, default=None, help="cap the episode length (default: the world's)")
+    v.add_argument("--altitude-base", type=float, default=20.0, metavar="BASE",
+                   help="vehicle i flies at BASE + STEP * i metres (default 20)")
+    v.add_argument("--altitude-step", type=float, default=2.0, metavar="STEP", help="see --altitude-base (default 2)")
+    v.add_argument("--airframe", choices=("unicycle", "multirotor"), default="unicycle",
                    help="unicycle: the paper's kinematics the policy was trained on (default); multirotor: velocity lag, "
                         "tilt limits, wind")
-    d.add_argument("--velocity-tau", type=float, default=None, help="multirotor velocity time constant, s")
-    d.add_argument("--wind-speed", type=float, default=None, help="steady wind, m/s (both airframes)")
-    d.add_argument("--wind-from", type=float, default=None, help="compass direction the wind blows from, degrees")
-    d.add_argument("--wind-gust", type=float, default=None, help="gust standard deviation per axis, m/s")
-    p.add_argument("--keys", default=None, metavar="DIR",
-                   help="swarm key directory (swarm-keys) to sign the bus with; default: a fresh one per episode")
-    p.add_argument("--zenoh-config", default=None, metavar="FILE",
-                   help="Zenoh JSON5 config for the hub and every agent (TLS certificates switch the endpoints to tls/)")
-    p.add_argument("--safety", choices=("on", "off"), default="on",
-                   help="the agents' separation filter between the policy and the setpoints (default on)")
-    p.add_argument("--tracking-tau", type=float, default=0.0, metavar="S",
+    for flag, help_text in PASSED_DYNAMICS:
+        v.add_argument(flag, type=float, default=None, help=f"{help_text} (default: the emulator's)")
+    g = p.add_argument_group("the agents (swarm-agent; docs/safety.md, docs/security.md)")
+    g.add_argument("--setpoint", choices=("velocity", "acceleration"), default="velocity",
+                   help="the setpoint kind the agents send")
+    add_filter_flags(g, "on", "every agent, between the policy and the setpoints")
+    g.add_argument("--leader-lost-s", type=float, default=1.0, help="agents' leader-lost bound (vehicle time)")
+    g.add_argument("--stale-s", type=float, default=0.5, help="agents' teammate staleness bound (vehicle time)")
+    g.add_argument("--tracking-tau", type=float, default=0.0, metavar="S",
                    help="the agents compensate a velocity loop of this time constant, s (swarm-agent --tracking-tau; "
                         "default 0: none); set it to the airframe's --velocity-tau to cancel the lag")
+    g.add_argument("--keys", default=None, metavar="DIR",
+                   help="swarm key directory (swarm-keys) to sign the bus with; default: a fresh one per episode")
+    g.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="Zenoh JSON5 config for the hub and every agent (TLS certificates switch the endpoints to tls/)")
     h = p.add_argument_group("a swarm across hosts (docs/network.md)")
     h.add_argument("--hosts", choices=("local", "netns"), default="local",
                    help="local: every process on this host's loopback (default); netns: each vehicle and the ground "
@@ -459,6 +467,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# The emulator's dynamics flags swarm-sitl passes on when given (float values; the emulator's defaults otherwise).
+PASSED_DYNAMICS: tuple[tuple[str, str], ...] = (
+    ("--velocity-tau", "multirotor velocity time constant, s"),
+    ("--wind-speed", "steady wind, m/s (both airframes)"),
+    ("--wind-from", "compass direction the wind blows from, degrees"),
+    ("--wind-gust", "gust standard deviation per axis, m/s"),
+)
+
+
 def emulator_dynamics_argv(a: argparse.Namespace) -> tuple[str, ...]:
     """The emulator flags for the dynamics options that were given, range-checked here by the emulator's own rules
     (ValueError) so that a bad value stops the run before any episode starts."""
@@ -467,9 +484,8 @@ def emulator_dynamics_argv(a: argparse.Namespace) -> tuple[str, ...]:
 
     AirframeConfig(a.airframe, 0.5 if a.velocity_tau is None else a.velocity_tau,
                    wind=WindConfig(a.wind_speed or 0.0, a.wind_from or 0.0, a.wind_gust or 0.0)).validate()
-    flags = (("--velocity-tau", a.velocity_tau), ("--wind-speed", a.wind_speed), ("--wind-from", a.wind_from),
-             ("--wind-gust", a.wind_gust))
-    return tuple(x for flag, value in flags if value is not None for x in (flag, repr(float(value))))
+    given = ((flag, getattr(a, flag[2:].replace("-", "_"))) for flag, _ in PASSED_DYNAMICS)
+    return tuple(x for flag, value in given if value is not None for x in (flag, repr(float(value))))
 
 
 def _raise_interrupt(signum, frame):  # SIGTERM takes the same clean path as Ctrl-C
@@ -490,6 +506,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"swarm-sitl: --tracking-tau must be in [0, 5] s, got {a.tracking_tau}", file=sys.stderr)
         return 2
     try:
+        opts.safety_params = filter_from_flags(a) or SafetyParams()
         opts.dynamics = emulator_dynamics_argv(a)
         opts.keys = Path(a.keys) if a.keys else None
         opts.zenoh_config = Path(a.zenoh_config) if a.zenoh_config else None

@@ -23,16 +23,15 @@ from __future__ import annotations
 import json
 import math
 import os
-import select
 import signal
 import sys
 import tempfile
 import time
-import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sim.config_schema import ConfigError, read_toml
 from swarm_bridge.sitl.ground_station import GroundStation
 from swarm_bridge.sitl.impair import Impairment, ImpairmentError, LinkSpec
 from swarm_bridge.sitl.launcher import PY, SitlOptions, SitlRun
@@ -51,7 +50,7 @@ LEASE_MS = 3000
 RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
-class NetConfigError(ValueError):
+class NetConfigError(ConfigError):
     """A --net-config that cannot be used; one line naming the file, the key and what is wrong."""
 
 
@@ -87,12 +86,10 @@ class NetConfig:
 
     @staticmethod
     def load(path: Path) -> "NetConfig":
-        if not path.is_file():
-            raise NetConfigError(f"{path}: no such net config file")
         try:
-            doc = tomllib.loads(path.read_text())
-        except tomllib.TOMLDecodeError as exc:
-            raise NetConfigError(f"{path}: not TOML: {exc}") from None
+            doc = read_toml(path, "no such net config file")
+        except ConfigError as exc:  # the one error type of a bad --net-config
+            raise NetConfigError(str(exc)) from None
         return NetConfig.from_dict(doc, str(path))
 
     @staticmethod
@@ -174,19 +171,11 @@ class NetConfig:
 
 
 def _wait_ready(child: Child, what: str, timeout_s: float = 60.0) -> dict:
-    """The child's first stdout line {"event": "ready", ...}; NetnsError with its log when it does not come."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([child.proc.stdout], [], [], 0.2)
-        if ready:
-            line = child.proc.stdout.readline()
-            if line:
-                info = json.loads(line)
-                if info.get("event") == "ready":
-                    return info
-        if not child.alive():
-            break
-    raise NetnsError(f"{what} did not become ready: {child.log_tail()}")
+    """The child's ready line (Child.wait_ready); NetnsError with its log when it does not come."""
+    info = child.wait_ready(timeout_s)
+    if info is None:
+        raise NetnsError(f"{what} did not become ready: {child.log_tail()}")
+    return info
 
 
 class NetSitlRun(SitlRun):

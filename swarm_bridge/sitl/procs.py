@@ -7,7 +7,9 @@ SIGTERM, so not even `kill -9` of the launcher leaves an orphan flying."""
 from __future__ import annotations
 
 import ctypes
+import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -66,6 +68,22 @@ class Child:
             os.killpg(self.pid, sig)
         except (ProcessLookupError, PermissionError):
             pass
+
+    def wait_ready(self, timeout_s: float = 60.0) -> dict | None:
+        """The first {"event": "ready", ...} line the child prints on its stdout pipe (other lines are skipped), or
+        None when it exits or `timeout_s` passes first; the caller raises its own error with `log_tail`."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            ready, _, _ = select.select([self.proc.stdout], [], [], 0.2)
+            if ready:
+                line = self.proc.stdout.readline()
+                if line:
+                    info = json.loads(line)
+                    if info.get("event") == "ready":
+                        return info
+            if not self.alive():
+                return None
+        return None
 
     def log_tail(self, lines: int = 15) -> str:
         if self.log_path is None or not self.log_path.exists():
