@@ -1,13 +1,15 @@
 """Learner throughput: AC-MASAC gradient updates per second against two eager versions of the same update.
 
-Usage: python benchmarks/learner_throughput.py [--seconds 40] [--rounds 8] [--threads 1] [--batch 256]
+Usage: python benchmarks/learner_throughput.py [--seconds 40] [--rounds 8] [--threads 1] [--batch 256] [--precisions auto]
 
 Paper-sized networks (encoders in -> 256 -> ReLU -> 128, E = 128, 4 heads, dropout 0.1, heads
 128 -> ReLU -> out, twin Q), paper observation profile (obs dim 7), batch 256, 5 followers, batches
 drawn from a StageReplay filled with random but plausible transitions. Every variant runs on the
 same number of torch threads (default 1). Variants:
 
-- ours bf16 and ours fp32: `policies.acmasac.ACMASAC.update` (its fused passes, policies/fused.py);
+- ours fp32 and ours bf16: `policies.acmasac.ACMASAC.update` (its fused passes, policies/fused.py); bf16
+  only on CPUs with bf16 matrix units (AMX-BF16 or AVX512-BF16; elsewhere PyTorch emulates it, an order
+  of magnitude slower), unless --precisions says otherwise;
 - ours at stage 1 (1 follower, the faster of the two precisions);
 - lean baseline (`LeanEagerSAC`, the reference the learner-speed bar is measured against): the same update, pair geometry
   included, written plainly and without waste: eager fp32, nn.Linear layers, each twin its own
@@ -605,9 +607,10 @@ def _equivalence(ours_by_precision: dict[str, ACMASAC], plain: PlainEagerSAC, b:
     """The checks run before timing; refuses (returns None) when a baseline does not compute what ours does."""
     out = {"plain_eval_outputs_max_abs_diff": check_same_computation(ours_by_precision["fp32"], plain, b)}
     tolerances = {"float64": 1e-6, "float32": 1e-4, "bf16": 0.15}
-    for label, model, dtype in (("float64", ours_by_precision["fp32"], torch.float64),
-                                ("float32", ours_by_precision["fp32"], torch.float32),
-                                ("bf16", ours_by_precision["bf16"], torch.float32)):
+    checks = [("float64", ours_by_precision["fp32"], torch.float64), ("float32", ours_by_precision["fp32"], torch.float32)]
+    if "bf16" in ours_by_precision:
+        checks.append(("bf16", ours_by_precision["bf16"], torch.float32))
+    for label, model, dtype in checks:
         diffs = check_lean_equivalence(model, b, dtype)
         worst = max(diffs.values())
         print(f"lean baseline vs ours ({label}): one update, same weights, batch and noise, dropout off: "
@@ -624,6 +627,21 @@ def _equivalence(ours_by_precision: dict[str, ACMASAC], plain: PlainEagerSAC, b:
     return out
 
 
+def bf16_units() -> str | None:
+    """The CPU's bf16 matrix units as /proc/cpuinfo names them (AMX-BF16, AVX512-BF16), or None without them.
+
+    Without them PyTorch emulates bf16 matmuls (measured on an AVX2-only AMD EPYC: 0.26 updates/s against
+    fp32's 3.4) and rounds differently enough that the bf16 equivalence check fails, so the bf16 variant is
+    only timed where the units exist (--precisions both forces it)."""
+    try:
+        flags = next((ln.split(":", 1)[1].split() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                      if ln.startswith("flags")), [])
+    except OSError:
+        return None
+    found = [f for f in ("amx_bf16", "avx512_bf16") if f in flags]
+    return ", ".join(found) or None
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=40.0,
@@ -631,7 +649,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--threads", type=int, default=1, help="torch threads for every variant (default 1: the bar's figure)")
     ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--precisions", choices=("auto", "fp32", "both"), default="auto",
+                    help="which of ours to time: auto (bf16 too where the CPU has bf16 units), fp32, or both")
     args = ap.parse_args(argv)
+    units = bf16_units()
+    with_bf16 = args.precisions == "both" or (args.precisions == "auto" and units is not None)
+    print(f"CPU bf16 units: {units or 'none'}; ours timed in " + ("bf16 and fp32" if with_bf16 else "fp32 only"))
     cores = os.cpu_count() or 1
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -647,16 +670,18 @@ def main(argv: list[str] | None = None) -> int:
     s5 = lambda: rep.sample(5, args.batch, 5, generator=gen)  # noqa: E731
     s1 = lambda: rep.sample(1, args.batch, 1, generator=gen)  # noqa: E731
 
-    checks = _equivalence({"fp32": ours32, "bf16": ours16}, plain, s5())
+    checks = _equivalence({"fp32": ours32, **({"bf16": ours16} if with_bf16 else {})}, plain, s5())
     if checks is None:
         return 1
 
-    variants = [Variant("ours bf16", ours16.update, s5), Variant("ours fp32", ours32.update, s5),
-                Variant("lean eager fp32 (baseline)", lean.update, s5), Variant("plain eager fp32 (old baseline)", plain.update, s5)]
+    ours32_v = Variant("ours fp32", ours32.update, s5)
+    ours16_v = Variant("ours bf16", ours16.update, s5) if with_bf16 else None
+    lean_v = Variant("lean eager fp32 (baseline)", lean.update, s5)
+    plain_v = Variant("plain eager fp32 (old baseline)", plain.update, s5)
+    variants = [v for v in (ours16_v, ours32_v, lean_v, plain_v) if v is not None]
     for v in variants:  # warm-up: allocator, oneDNN primitive caches, Adam state creation
         for _ in range(3):
             v.update(v.sample())
-    ours16_v, ours32_v, lean_v, plain_v = variants
     for r in range(args.rounds):
         # Interleaved one update at a time (the order rotated each round), so that load from other jobs, which
         # comes in bursts of seconds on a shared machine, hits every variant alike.
@@ -668,10 +693,10 @@ def main(argv: list[str] | None = None) -> int:
             for v in order:
                 v.step()
         rates = [v.round_rate(r) for v in variants]
-        best = max(rates[0], rates[1])
+        best = max(v.round_rate(r) for v in (ours16_v, ours32_v) if v is not None)
         print(f"round {r + 1}/{args.rounds}: " + ", ".join(f"{v.name} {x:.2f}/s" for v, x in zip(variants, rates))
-              + f"; ours / lean {best / rates[2]:.2f}x, ours / plain {best / rates[3]:.2f}x", flush=True)
-    bf16_faster = ours16_v.rate >= ours32_v.rate
+              + f"; ours / lean {best / lean_v.round_rate(r):.2f}x, ours / plain {best / plain_v.round_rate(r):.2f}x", flush=True)
+    bf16_faster = ours16_v is not None and ours16_v.rate >= ours32_v.rate
     best = ours16_v if bf16_faster else ours32_v
     one = Variant("ours stage 1 (1 follower, " + ("bf16" if bf16_faster else "fp32") + ")",
                   ACMASAC(SACConfig(**{**base_cfg.to_dict(), "bf16": bf16_faster})).update, s1)
@@ -702,7 +727,8 @@ def main(argv: list[str] | None = None) -> int:
                       "ratio_vs_lean_cpu_time": round(best.cpu_rate / lean_v.cpu_rate, 3),
                       "baseline_updates_per_s": round(plain_v.rate, 3), "ratio": round(ratio_plain, 3),
                       "ratio_per_round": per_round(best, plain_v),
-                      "updates_per_s_fp32": round(ours32_v.rate, 3), "updates_per_s_bf16": round(ours16_v.rate, 3),
+                      "updates_per_s_fp32": round(ours32_v.rate, 3), "updates_per_s_bf16": round(ours16_v.rate, 3) if ours16_v else None,
+                      "cpu_bf16_units": units,
                       "updates_per_cpu_s": {v.name: round(v.cpu_rate, 3) for v in variants},
                       "updates_per_s_1_follower": round(one.rate, 3),
                       "ratio_1_follower_vs_padded_baseline": round(one.rate / plain_v.rate, 3),

@@ -157,11 +157,12 @@ def attention(block: nn.Module, query: torch.Tensor, ents: torch.Tensor, rel: to
         # One query (the leader's): the query moves into entity space (q_h^T W_k,h, per head) instead of every
         # entity into key space, and the weights average the entities before W_v: two small matmuls per
         # side in place of the key and value projections of all 1 + F entities.
-        eye = torch.eye(h, dtype=wk.dtype, device=wk.device)
-        to_ent = (wk.transpose(1, 2).reshape(m, h, d, 1, e) * eye.view(1, h, 1, h, 1)).reshape(m, e, h * e)
+        # Per head, batched over (member, head): q_h (B, d) @ W_k,h^T (d, E). (A block-diagonal (E, H E) matrix
+        # would do it in one matmul, at H times the multiply-adds, three quarters of them by zero.)
+        q_heads = q.view(m, b, h, d).transpose(1, 2)  # (M, H, B, d)
         q_bias = (q.view(m, b, h, d) * bk.view(m, 1, h, d)).sum(-1).view(m * b * h, 1, 1)  # q_h . b_k,h
         ents_mb = ents.reshape(m * b, nk, e)
-        q_ent = torch.bmm(q.view(m, b, e), to_ent).view(m * b, h, e)
+        q_ent = torch.matmul(q_heads, wk.transpose(1, 2).reshape(m, h, d, e)).transpose(1, 2).reshape(m * b, h, e)
         s_k = torch.baddbmm(s_g.view(m * b, h, nk) + q_bias.view(m * b, h, 1), q_ent, ents_mb.transpose(1, 2))
     else:
         k, v = _linear(ents, wkv, bkv).view(m, b, nk, 2, e).unbind(3)  # (M, B, Nk, E) each
@@ -174,9 +175,9 @@ def attention(block: nn.Module, query: torch.Tensor, ents: torch.Tensor, rel: to
         w = _dropout(w)
     if nq == 1:
         w_mb = w.permute(1, 2, 3, 4, 0).reshape(m * b, h, nk)
-        ent_mean = torch.bmm(w_mb, ents_mb).view(m, b, h * e)  # each head's weighted entities
-        from_ent = (wv.reshape(m, e, h, d).transpose(1, 2).unsqueeze(3) * eye.view(1, h, 1, h, 1)).reshape(m, h * e, e)
-        ctx = torch.bmm(ent_mean, from_ent) + (w_mb.sum(-1).view(m, b, h, 1) * bv.view(m, 1, h, d)).view(m, b, e)
+        ent_mean = torch.bmm(w_mb, ents_mb).view(m, b, h, e).transpose(1, 2)  # each head's weighted entities (M, H, B, E)
+        ctx = torch.matmul(ent_mean, wv.reshape(m, e, h, d).transpose(1, 2)).transpose(1, 2).reshape(m, b, e)  # per head, W_v,h
+        ctx = ctx + (w_mb.sum(-1).view(m, b, h, 1) * bv.view(m, 1, h, d)).view(m, b, e)
     else:
         ctx = torch.matmul(w.permute(1, 2, 3, 4, 0), v.view(m, b, nk, h, d).transpose(2, 3))  # (M, B, H, Nq, d)
         ctx = ctx.transpose(2, 3).reshape(m, b * nq, e)
