@@ -77,6 +77,7 @@ class Trainer:
         self.world = load_world(self.curriculum.world, observation_profile=r.profile,
                                 **({} if match is None else {"leader_speed_match": match}))
         self.env = BatchedSwarmEnv(self.world, r.num_envs)
+        self.shield_on = np.ones(r.num_envs, dtype=bool)  # a "fading" stage: which environments' episodes fly the shield
         # training seeds: derived from (run seed, stage); evaluation uses a disjoint base (policies.evaluate)
         self.obs = self.env.reset(seeds=rng.derive_seed(np.uint64(r.seed), np.uint64(self.curriculum.stage),
                                                         np.arange(r.num_envs, dtype=np.uint64)))
@@ -91,7 +92,8 @@ class Trainer:
     def _counters(self) -> dict:
         return {"updates": self.updates, "transitions": self.transitions, "episodes": self.episodes,
                 "wall_s": self.wall_s, "finished": self.finished, "actor_frozen_until": self.actor_frozen_until,
-                "curriculum_complete": self.curriculum_complete, "selection": self.selection.to_dict()}
+                "curriculum_complete": self.curriculum_complete, "selection": self.selection.to_dict(),
+                "shield_on": self.shield_on.tolist()}
 
     def save(self, name: str = CHECKPOINT) -> None:
         save_atomic(self.state(), self.out / name)
@@ -120,6 +122,8 @@ class Trainer:
         self.actor_frozen_until = c.get("actor_frozen_until", 0)
         self.curriculum_complete = c.get("curriculum_complete", False)
         self.selection = SelectionState.from_dict(c.get("selection"))
+        if "shield_on" in c:
+            self.shield_on = np.asarray(c["shield_on"], dtype=bool)
         saved_warmup = s["config"]["run"].get("critic_warmup_updates", 1000)
         if self.actor_frozen_until and saved_warmup != self.cfg.run.critic_warmup_updates:
             # a resume that changes the warm-up applies it to the stage in progress too
@@ -180,7 +184,8 @@ class Trainer:
         """(flown, learnt): the normalised actions the world steps and those the replay stores. Uniform random during
         stage 1's warm-up, else the policy's sample (its mean with run.explore = false); on a shielded stage the world
         flies them through the separation filter, and the replay keeps the filtered action ("flown") or the policy's
-        own ("proposed", penalised in `_shield_penalty`)."""
+        own ("proposed", penalised in `_shield_penalty`); on a "fading" stage only the environments whose episode
+        drew the shield (`shield_on`, `_draw_shield`) fly and store the filtered action."""
         r = self.cfg.run
         if self.curriculum.stage == 1 and self.transitions < r.warmup_transitions:
             act = self.np_rng.uniform(-1, 1, (r.num_envs, 1 + self.max_followers, 2)) * np.concatenate(
@@ -191,7 +196,16 @@ class Trainer:
         if shield == "off":
             return act, act
         flown = self._shielded(act)
+        if shield == "fading":
+            flown = np.where(self.shield_on[:, None, None], flown, act)
         return flown, (act if shield == "proposed" else flown)
+
+    def _draw_shield(self, env_index: int) -> None:
+        """A "fading" stage: whether environment `env_index`'s next episode flies the shield, with probability
+        1 - k / run.shield_fade_episodes (k: the stage's finished episodes), from the run's own generator (so that a
+        resume draws the same)."""
+        p = max(0.0, 1.0 - self.curriculum.stage_episodes / self.cfg.run.shield_fade_episodes)
+        self.shield_on[env_index] = p > 0 and self.np_rng.random() < p
 
     def _shield_penalty(self, flown: np.ndarray, learnt: np.ndarray, fm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-step reward penalties (leader (E,), followers (E, F)) for the filter's change to the stored action:
@@ -300,6 +314,8 @@ class Trainer:
             # return grows with episode length through the followers' per-step rewards, so its CV
             # measures how far the goal was, not how stable the policy is.
             stage_done |= self.curriculum.record(bool(ep["success"][i]), float(ep["fkr"][i]), float(ep["return_leader"][i]))
+            if self.curriculum.shield == "fading":
+                self._draw_shield(i)
         self._ep_fh.flush()
         return stage_done and not self.curriculum_complete
 
@@ -312,7 +328,8 @@ class Trainer:
               f"total ep {self.episodes} | window SR {w['sr']:.2f} FKR {w['fkr']:.2f} CV {w['cv']:.2f} | "
               f"updates {self.updates} ({rate:.1f}/s) transitions {self.transitions} | "
               f"alpha L {metrics.get('alpha_leader', float('nan')):.3f} F {metrics.get('alpha_follower', float('nan')):.3f} | "
-              f"elapsed {self.wall_s / 60:.1f} min, budget left {eta_budget / 60:.1f} min", flush=True)
+              f"elapsed {self.wall_s / 60:.1f} min, budget left {eta_budget / 60:.1f} min"
+              + (f" | shield on {self.shield_on.mean():.0%} of envs" if cur.shield == "fading" else ""), flush=True)
         self._up_csv.writerow((self.updates, cur.stage, round(self.wall_s, 1), round(rate, 2)) +
                               tuple(round(metrics.get(k, float("nan")), 5) for k in UPDATE_METRICS))
         self._up_fh.flush()

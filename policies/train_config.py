@@ -45,7 +45,7 @@ class RunConfig:
     # when the last stage's criteria are met: "stop" the run there (the recipe) or "continue" training on the
     # last world until run.max_updates (a fixed budget, as the method comparison needs; docs/methods.md)
     after_curriculum: str = "stop"
-    # (decision) the per-stage shield schedule is curriculum.shield ("off", "flown", "proposed"); with a stage
+    # (decision) the per-stage shield schedule is curriculum.shield ("off", "flown", "proposed", "fading"); with a stage
     # shielded, the separation filter (swarm_bridge.safety) flies the actions with this d_safe (m). Above the onboard
     # filter's 5 m, a policy that learns to keep the training filter idle leaves the flight filter idle too
     shield_d_safe: float = 5.0
@@ -54,6 +54,10 @@ class RunConfig:
     # correction (norm ~1) costs what hugging a teammate does, and the leader's likewise its crowding coefficient
     shield_penalty_leader: float = 5.0
     shield_penalty_follower: float = 100.0
+    # on a "fading" stage: each environment's episode is flown through the filter (and stored as flown) with
+    # probability 1 - k / shield_fade_episodes, k the stage's episodes finished when it starts, then never: the shield
+    # is taken away gradually instead of at a stage change (docs/safety.md)
+    shield_fade_episodes: int = 1000
     # > 0: in the last stage, every this many updates the policy is scored on validation seeds and the best kept as
     # RUN/best.pt (policies.selection: the checkpoint selection is part of the training command); 0: no selection
     select_every_updates: int = 0
@@ -83,7 +87,7 @@ class TrainConfig:
 
 CRITIC_TRANSFERS = ("reinit", "keep")
 AFTER_CURRICULUM = ("stop", "continue")
-SHIELDS = ("off", "flown", "proposed")
+SHIELDS = ("off", "flown", "proposed", "fading")
 _COUNT, _SHARE = Number(1, None, integer=True), Number(0.0, 1.0)
 # The bounds and choices of the training keys, declared once (sim.config_schema); a key not named here takes
 # the plain spec of its default's type (a finite number, an integer >= 0, true / false, a string).
@@ -94,7 +98,7 @@ TRAIN_SCHEMA: dict[tuple[str, str], Spec] = {
     ("run", "after_curriculum"): Choice(AFTER_CURRICULUM), ("run", "shield_d_safe"): Number(0.5, 100.0),
     ("run", "select_episodes"): _COUNT,
     ("run", "shield_penalty_leader"): Number(0.0, None), ("run", "shield_penalty_follower"): Number(0.0, None),
-    ("run", "critic_transfer"): Choice(CRITIC_TRANSFERS),
+    ("run", "critic_transfer"): Choice(CRITIC_TRANSFERS), ("run", "shield_fade_episodes"): _COUNT,
     ("sac", "gamma"): _SHARE, ("sac", "tau"): _SHARE, ("curriculum", "sr_threshold"): _SHARE,
     ("curriculum", "fkr_threshold"): _SHARE, ("curriculum", "rho_base"): _SHARE, ("curriculum", "rho_decay"): _SHARE,
     ("curriculum", "rho_min"): _SHARE, ("mlp", "exploration_noise"): _SHARE, ("sac", "bc_coef"): Number(0.0, None),
@@ -173,8 +177,8 @@ def refuse_idle_keys(cfg: TrainConfig, written: dict, source: str) -> None:
     """Refuse settings written in `written` ({table: {key: value}}: a file, or --set overrides) that nothing reads
     in `cfg`: a shield setting no stage uses, selection settings with the selection off."""
     run_doc, shield = written.get("run", {}), cfg.curriculum.shield
-    readers = {"shield_d_safe": ("flown", "proposed"), "shield_penalty_leader": ("proposed",),
-               "shield_penalty_follower": ("proposed",)}
+    readers = {"shield_d_safe": ("flown", "proposed", "fading"), "shield_penalty_leader": ("proposed",),
+               "shield_penalty_follower": ("proposed",), "shield_fade_episodes": ("fading",)}
     for key, modes in readers.items():
         if key in run_doc and not any(s in modes for s in shield):
             raise ConfigError(f"{source}: key 'run.{key}' has no effect: no stage of curriculum.shield is "

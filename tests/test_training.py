@@ -11,7 +11,7 @@ import torch
 
 from policies import train
 from policies.checkpoint import load, save_atomic
-from policies.train_config import build_train_config, load_train_config
+from policies.train_config import build_train_config, load_train_config, refuse_idle_keys
 from sim.worlds import ConfigError
 
 torch.set_num_threads(1)
@@ -342,6 +342,48 @@ def test_proposed_shield_replay_stores_the_policy_action_and_penalises_the_corre
     flown2, learnt2 = Trainer(cfg, tmp_path / "run2")._behaviour(zl, zf, fm)
     assert flown2 is learnt2
     assert not np.any(trainer._shield_penalty(flown2, learnt2, fm)[1])
+
+
+def test_fading_shield_flies_the_filter_only_where_the_episode_drew_it_and_fades_to_none(tmp_path):
+    """A "fading" shield stage: environments whose episode drew the shield fly and store the filtered action, the
+    others the policy's own; the draw's probability falls from 1 at the stage's start to 0 after
+    run.shield_fade_episodes episodes, and the draws survive a checkpoint. Followers stacked 4 m from the leader, so
+    that the filter acts."""
+    from policies.train import Trainer
+
+    cfg = load_train_config(str(ROOT / "configs" / "train" / "acmasac_shield_fading.toml"))
+    assert cfg.curriculum.shield[-2:] == ("fading", "off") and cfg.run.shield_fade_episodes > 0
+    cfg = build_train_config({"run": {"num_envs": 4, "warmup_transitions": 0, "explore": False, "shield_fade_episodes": 10},
+                              "curriculum": {"worlds": ["world5"], "shield": ["fading"], "max_episodes_per_stage": [99]}}, "t.toml")
+    trainer = Trainer(cfg, tmp_path / "run")
+    assert trainer.shield_on.all()  # a stage starts with every episode shielded
+    env = trainer.env
+    env.followers[:, :, :2] = env.leader[:, None, :2] + np.array([4.0, 0.0])
+    env.followers[:, :, 2:] = env.leader[:, None, 2:]
+    zl, zf, fm = trainer.obs
+    trainer.shield_on[:] = [True, False, True, False]
+    flown, learnt = trainer._behaviour(zl, zf, fm)
+    own = trainer.learner.act(zl, zf, fm, deterministic=True)
+    assert flown is learnt  # what flew is what is stored
+    assert np.array_equal(flown[[1, 3]], own[[1, 3]])
+    assert np.array_equal(flown[[0, 2]], trainer._shielded(own)[[0, 2]]) and not np.allclose(flown[[0, 2]], own[[0, 2]])
+
+    def share_drawn(finished: int, n: int = 2000) -> float:
+        trainer.curriculum.stage_episodes = finished
+        hits = 0
+        for _ in range(n):
+            trainer._draw_shield(0)
+            hits += bool(trainer.shield_on[0])
+        return hits / n
+    assert share_drawn(0) == 1.0 and share_drawn(10) == 0.0 and share_drawn(25) == 0.0
+    assert abs(share_drawn(5) - 0.5) < 0.05 and abs(share_drawn(8) - 0.2) < 0.04
+    trainer.shield_on[:] = [False, True, True, False]
+    again = Trainer(cfg, tmp_path / "run2")
+    again.restore(trainer.state())
+    assert again.shield_on.tolist() == [False, True, True, False]
+    with pytest.raises(ConfigError, match="run.shield_fade_episodes.*no stage"):
+        refuse_idle_keys(build_train_config({"run": {"shield_fade_episodes": 10}}, "t.toml"),
+                         {"run": {"shield_fade_episodes": 10}}, "t.toml")
 
 
 def test_the_stage_world_takes_the_curriculum_speed_match_and_scores_like_the_old_meanmatch_world(tmp_path):
