@@ -124,7 +124,9 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
     """Run `episodes` episodes (one per slot) deterministically; returns (summary, trajectories).
 
     `safety` runs the onboard separation filter (swarm_bridge.safety) on every vehicle between the
-    policy and the world, as each agent does in flight; the summary then carries `safety`."""
+    policy and the world, as each agent does in flight; the summary then carries `safety`, with `breaches`:
+    every episode whose closest approach fell below d_safe, the step it happened, the closest pair at the spawn and
+    whether the filter was already infeasible on the episode's first tick: with either, the spawn left it no way out."""
     env = BatchedSwarmEnv(world, episodes, autoreset=False, observation_profile=policy.profile, **(overrides or {}))
     roles = env.roles
     obs = env.reset(seeds=eval_seeds(seed, episodes))
@@ -135,6 +137,8 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
     recorder.begin()
     dropper = PacketDropout(p_drop, drop_mode, episodes, env.max_followers, seed)
     stats = InterventionStats() if safety is not None else None
+    closest, closest_step = np.full(episodes, np.inf), np.zeros(episodes, int)
+    infeasible_at_start = np.zeros(episodes, bool)
     done = np.zeros(episodes, bool)
     t0 = last = time.monotonic()
     for step in range(env.world.episode_steps):
@@ -143,8 +147,14 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
             filtered = filter_world(env, phys, safety)
             live = np.concatenate([np.ones((episodes, 1), bool), env.follower_mask], axis=1) & ~done[:, None]
             stats.add(phys, filtered, live)
+            if step == 0:
+                infeasible_at_start = (~filtered.feasible & live).any(axis=1)
+                spawn_closest = _closest_pair(env)
             phys = filtered.action
         res = env.step(unscale_action(phys, roles))
+        d = np.where(done, np.inf, res.info["min_pair_distance"])
+        closer = d < closest
+        closest[closer], closest_step[closer] = d[closer], step
         recorder.record(res)
         if "episode" in res.info:
             ep = dict(res.info["episode"])
@@ -161,10 +171,27 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
         if done.all():
             break
     summary = collector.summary()
-    filter_doc = None if stats is None else stats.summary() | {"enabled": True, "params": asdict(safety)}
+    filter_doc = None
+    if stats is not None:
+        breaches = [{"episode": int(e), "closest_m": round(float(closest[e]), 3), "step": int(closest_step[e]),
+                     "spawn_closest_m": round(float(spawn_closest[e]), 3),
+                     "filter_infeasible_at_first_tick": bool(infeasible_at_start[e])}
+                    for e in np.flatnonzero(closest < safety.d_safe)]
+        doomed = sum(b["filter_infeasible_at_first_tick"] or b["spawn_closest_m"] < safety.d_safe for b in breaches)
+        filter_doc = stats.summary() | {"enabled": True, "params": asdict(safety), "breaches": breaches,
+                                        "breaches_from_spawn": doomed}
     summary.update({"world": world, "seed": seed, "p_drop": p_drop, "drop_mode": drop_mode, "profile": policy.profile,
                     "eval_seed_base": EVAL_SEED_BASE, "safety": filter_doc})
     return summary, recorder.episodes
+
+
+def _closest_pair(env: BatchedSwarmEnv) -> np.ndarray:
+    """(E,) the smallest horizontal distance between two live vehicles of each slot now (inf: fewer than two)."""
+    pos = np.concatenate([env.leader[:, None, :2], env.followers[:, :, :2]], axis=1)
+    live = np.concatenate([np.ones((env.num_envs, 1), bool), env.follower_mask], axis=1)
+    d = np.linalg.norm(pos[:, :, None] - pos[:, None], axis=-1)
+    pair = live[:, :, None] & live[:, None] & ~np.eye(pos.shape[1], dtype=bool)
+    return np.where(pair, d, np.inf).reshape(env.num_envs, -1).min(axis=1)
 
 
 def format_table(rows: dict[str, dict[str, Any]]) -> str:
@@ -232,6 +259,13 @@ def main(argv: list[str] | None = None) -> int:
         results[Path(w).stem] = summary
         trajectories[Path(w).stem] = trajs
     print(format_table(results))
+    for name, r in results.items():
+        if r.get("safety"):
+            f = r["safety"]
+            print(f"{name}: filter acted on {f['intervention_rate']:.0%} of vehicle ticks; closer than d_safe "
+                  f"{f['params']['d_safe']:g} m in {len(f['breaches'])} of {r['episodes']} episodes, "
+                  f"{f['breaches_from_spawn']} of them from the spawn (a pair spawned closer, or the filter infeasible "
+                  "from the first tick)")
     if args.json:
         doc = results[next(iter(results))] if len(results) == 1 else results
         try:

@@ -214,6 +214,7 @@ class BatchedSwarmEnv:
         info: dict[str, Any] = {
             "final_obs_leader": final_l, "final_obs_followers": final_f, "done": done, "outcome": outcome,
             "in_formation": all_in, "d_goal": ev.d_goal, "episode_seed": self.episode_seed.copy(),
+            "min_pair_distance": ev.min_pair_distance,  # this step's closest approach of any two vehicles (inf: no pair)
         }
         if done.any():
             length = self.t.astype(np.float64)

@@ -2,6 +2,8 @@
 pairs, five followers sent to one point, followers sent straight at the leader, a teammate whose
 samples go stale mid-approach, an obstacle dead ahead; and bit-equal actions when nobody is in reach."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -11,6 +13,8 @@ from sim.contract import (
 from sim.env import BatchedSwarmEnv
 from sim.events import closest_approach
 from swarm_bridge.safety import InterventionStats, SafetyParams, filter_actions, filter_swarm
+
+ROOT = Path(__file__).resolve().parents[1]
 
 D_SAFE = SafetyParams().d_safe
 CORNERS = [[465.0, 201.0], [465.0, 399.0], [234.0, 399.0]]  # obstacles parked in the region's corners
@@ -217,3 +221,26 @@ def test_an_agent_config_with_filter_settings_out_of_range_is_refused():
     cfg = AgentConfig(uav_id=1, role="leader", connect="udpout:127.0.0.1:9", policy="p", safety=SafetyParams(share=0.0))
     with pytest.raises(ConfigError, match=r"key 'safety.share': expected a number in \[0.05, 1.0\], got 0.0"):
         cfg.validate()
+
+
+def test_swarm_eval_lists_every_breach_of_d_safe_and_says_which_the_spawn_caused():
+    """With the filter on, the evaluation names each episode whose closest approach fell below d_safe: the closest
+    distance, its step, the closest pair at the spawn and whether the filter was infeasible on the first tick. Here
+    followers spawn on a thin ring with no spacing rule, so some start inside d_safe or on a collision course
+    closer than their turning circles allow. The list agrees with the episodes' own minimum separations."""
+    from policies.evaluate import evaluate, load_policy
+
+    summary, _ = evaluate(load_policy(str(ROOT / "policies" / "pretrained" / "acmasac")), "world5", 12, seed=0,
+                          progress=False, safety=SafetyParams(),
+                          overrides={"follower_separation": 0.0, "follower_ring": (30.0, 32.0)})
+    f, sep = summary["safety"], summary["min_separation"]
+    breaches = f["breaches"]
+    assert len(breaches) == sep["below_5m"] > 0  # d_safe is 5 m: the same episodes the separation summary counts
+    assert min(b["closest_m"] for b in breaches) == pytest.approx(sep["min"], abs=1e-3)
+    assert all(b["closest_m"] < 5.0 and 0 <= b["step"] < 800 and b["spawn_closest_m"] >= b["closest_m"] - 1e-3
+               for b in breaches)
+    from_spawn = [b for b in breaches if b["spawn_closest_m"] < 5.0 or b["filter_infeasible_at_first_tick"]]
+    assert f["breaches_from_spawn"] == len(from_spawn) > 0
+    assert any(b["filter_infeasible_at_first_tick"] and b["spawn_closest_m"] >= 5.0 for b in breaches)  # a course, not a spot
+    plain, _ = evaluate(load_policy(str(ROOT / "policies" / "pretrained" / "acmasac")), "world5", 2, seed=0, progress=False)
+    assert plain["safety"] is None
