@@ -44,6 +44,19 @@ def _first_valid(valid: np.ndarray) -> np.ndarray:
     return np.argmax(valid, axis=-1)
 
 
+def _course_clear(cx: np.ndarray, cy: np.ndarray, speed: np.ndarray, heading: np.ndarray, placed: np.ndarray,
+                  horizon_s: float, distance: float) -> np.ndarray:
+    """(K, C) candidates at (cx, cy) flying `heading` (K, C) at `speed` (K,): True where, every vehicle flying straight,
+    none comes within `distance` of any of `placed` (K, P, 4: x, y, v, psi) in the next `horizon_s` seconds."""
+    vx, vy = speed[:, None] * np.cos(heading), speed[:, None] * np.sin(heading)
+    px, py = placed[..., 2] * np.cos(placed[..., 3]), placed[..., 2] * np.sin(placed[..., 3])
+    rx, ry = cx[:, :, None] - placed[:, None, :, 0], cy[:, :, None] - placed[:, None, :, 1]  # (K, C, P)
+    dvx, dvy = vx[:, :, None] - px[:, None], vy[:, :, None] - py[:, None]
+    dd = dvx * dvx + dvy * dvy
+    t = np.clip(np.where(dd > 0, -(rx * dvx + ry * dvy) / np.where(dd > 0, dd, 1.0), 0.0), 0.0, horizon_s)
+    return (np.hypot(rx + t * dvx, ry + t * dvy) >= distance).all(axis=-1)
+
+
 def spawn(world: WorldConfig, seeds: np.ndarray) -> Scenario:
     """Draw K initial scenarios, one per seed (docs/world.md, Spawns)."""
     seeds = np.atleast_1d(np.asarray(seeds, dtype=np.uint64))
@@ -74,11 +87,16 @@ def spawn(world: WorldConfig, seeds: np.ndarray) -> Scenario:
         if j > 0:
             d = np.hypot(cx[:, :, None] - followers[:, None, :j, 0], cy[:, :, None] - followers[:, None, :j, 1])
             valid &= (d >= world.follower_separation).all(axis=-1)
+        speed = _lerp(u[:, -2], world.follower_speed)
+        if world.follower_spawn_clear_s > 0:  # a heading per candidate (the candidate's third draw), kept only on a clear course
+            heading = _lerp(cu[..., 2], (-np.pi, np.pi))
+            placed = np.concatenate([leader[:, None], followers[:, :j]], axis=1)
+            valid &= _course_clear(cx, cy, speed, heading, placed, world.follower_spawn_clear_s, world.follower_separation)
         k = _first_valid(valid)
         followers[:, j, 0] = np.clip(cx[rows, k], margin, AIRSPACE_X - margin)
         followers[:, j, 1] = np.clip(cy[rows, k], margin, AIRSPACE_Y - margin)
-        followers[:, j, 2] = _lerp(u[:, -2], world.follower_speed)
-        followers[:, j, 3] = _lerp(u[:, -1], (-np.pi, np.pi))
+        followers[:, j, 2] = speed
+        followers[:, j, 3] = heading[rows, k] if world.follower_spawn_clear_s > 0 else _lerp(u[:, -1], (-np.pi, np.pi))
     follower_mask = np.broadcast_to(np.arange(F) < world.followers, (K, F)).copy()
 
     obstacles = np.zeros((K, O, 2))

@@ -59,6 +59,11 @@ class WorldConfig:
     follower_ring: Range = (30.0, 100.0)
     follower_edge_clearance: float = 40.0
     follower_separation: float = 10.0
+    # (decision, beyond the paper) > 0: a follower is placed only on a course that keeps it follower_separation from
+    # every vehicle placed before it (the leader included) for this many seconds, all flying straight at their spawn
+    # velocities; its heading is then drawn per candidate. 0: headings drawn regardless of course (the paper's
+    # spawn, which starts some pairs on collisions no filter can avoid, docs/safety.md)
+    follower_spawn_clear_s: float = 0.0
     follower_far_x: Range = (466.0, 630.0)
     follower_far_y: Range = (75.0, 201.0)
     follower_speed: Range = (10.0, 30.0)
@@ -115,6 +120,7 @@ WORLD_SCHEMA: dict[str, Spec] = {
     "noise_std": Number(0.0, 100.0), "obstacle_goal_clearance": Number(0.0, 1000.0),
     "obstacle_vehicle_clearance": Number(0.0, 1000.0), "follower_edge_clearance": Number(0.0, 300.0),
     "follower_separation": Number(0.0, 100.0), "vehicle_collision_radius": Number(0.0, 100.0),
+    "follower_spawn_clear_s": Number(0.0, 60.0, unit="s"),
     "separation_radius": Number(0.0, 200.0),
     "observation_profile": Choice(PROFILES), "obstacle_motion": Choice(("dynamic", "static")),
     "follower_spawn": Choice(("near", "far")), "leader_speed_match": Choice(("sum", "mean")),

@@ -97,3 +97,35 @@ def test_one_error_type_for_every_config():
 
     assert ConfigError is SchemaError is TrainError
     assert issubclass(ConfigError, ValueError)  # callers that catch ValueError keep working
+
+
+def test_spawn_clear_courses_keep_every_new_follower_off_a_collision_course():
+    """follower_spawn_clear_s > 0: each follower is placed on a heading that keeps it follower_separation from every
+    vehicle placed before it (leader included) for that many seconds, all flying straight. Measured on 2000 spawns
+    against the same check written out here; with the key at 0 some spawns start on such courses (the paper's
+    spawn), and headings stay spread over the circle either way."""
+    import numpy as np
+
+    from sim.scenario import spawn
+
+    def conflicts(sc, horizon: float, distance: float) -> np.ndarray:
+        """(K,) spawns with a pair closer than `distance` within `horizon` s, straight flight, from the states."""
+        s = np.concatenate([sc.leader[:, None], sc.followers], axis=1)
+        p, v = s[..., :2], s[..., 2:3] * np.stack([np.cos(s[..., 3]), np.sin(s[..., 3])], axis=-1)
+        bad = np.zeros(len(s), bool)
+        for t in np.linspace(0.0, horizon, 201):
+            q = p + t * v
+            d = np.linalg.norm(q[:, :, None] - q[:, None], axis=-1) + np.eye(s.shape[1]) * 1e9
+            bad |= (d < distance - 1e-6).any(axis=(1, 2))
+        return bad
+
+    seeds = np.arange(2000, dtype=np.uint64)
+    paper = spawn(load_world("world5"), seeds)
+    clear = spawn(load_world("world5", follower_spawn_clear_s=2.0), seeds)
+    assert conflicts(paper, 2.0, 10.0).mean() > 0.05  # the paper's spawn: some pairs start on a collision course
+    assert conflicts(clear, 2.0, 10.0).mean() < 0.002  # only where all 16 candidates failed (then the first is taken)
+    assert np.array_equal(paper.leader, clear.leader) and np.array_equal(paper.followers[..., 2], clear.followers[..., 2])
+    hist, _ = np.histogram(clear.followers[..., 3], bins=8, range=(-np.pi, np.pi))
+    assert hist.min() > 0.6 * hist.mean()  # headings still cover the circle
+    with pytest.raises(ConfigError, match="follower_spawn_clear_s"):
+        load_world("world5", follower_spawn_clear_s=-1.0)
