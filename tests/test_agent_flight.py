@@ -105,6 +105,9 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
     # this busy machine (several agents, the emulator and Zenoh in one process) must not make a follower hold
     await s.fly(3.0)
     emu = s.emu
+    # the leader's ticks against the episode clock, read together now: the episode may end (world5's rules) while the
+    # checks below run, and the vehicles fly on after it, so ticks counted later would outrun the clock
+    ticks_at, span_s, running = s.agents[0].policy_ticks, emu.episode.step * 0.1, not emu.episode.finished
     # every vehicle flew the setpoint mode at the policy's speeds, at its own held altitude
     setpoint_mode = "OFFBOARD" if flavour == "px4" else "GUIDED"
     for i, a in enumerate(s.agents):
@@ -115,17 +118,16 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
         assert a.policy_ticks >= 20, a.status()  # 3 s at 10 Hz of vehicle time, give or take the start
         assert a.link.counters.sent_setpoints >= a.policy_ticks
     # what the vehicles fly is the policy's turn rate (the emulator inverts the setpoint to [u, omega])
-    matches = 0
-    for _ in range(5):
+    matches = 0  # sampled from outside both loops, so a sample may fall between a new action and its setpoint
+    for _ in range(10):
         acts = [None if a.last_action is None else float(a.last_action[1]) for a in s.agents]
         flown = [float(w) for w in emu.omega]
         matches += all(x is not None and abs(x - w) < 1e-3 for x, w in zip(acts, flown))
         await asyncio.sleep(0.013)
     assert emu.episode.finished or matches >= 2, (acts, flown)
     # the tick follows the vehicle clock: about rate_hz ticks per emulated second while flying
-    lead = s.agents[0]
-    span_s = emu.episode.step * 0.1
-    assert lead.policy_ticks == pytest.approx(span_s * 10, rel=0.25, abs=3)
+    assert running and span_s >= 3.0
+    assert ticks_at == pytest.approx(span_s * 10, rel=0.25, abs=3)
     # each agent heard every teammate on the bus, every sample signed and verified
     for a in s.agents:
         assert set(a.bus.teammates) == {b.cfg.uav_id for b in s.agents} - {a.cfg.uav_id}

@@ -36,6 +36,19 @@ def fly_until(c: Client, emu, cond, seconds: float, **sp) -> None:
         c.stream(0.05, **sp)
 
 
+def heartbeat_while_streaming(c: Client, seconds: float = 3.0, **sp):
+    """The vehicle's next HEARTBEAT, read while `sp` keeps streaming: heartbeats come about once a second of wall
+    time, and with the stream stopped the offboard-loss failsafe (COM_OF_LOSS_T, 1 s of wall time) may switch the
+    mode before the next one is sent."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        c.setpoint(**sp)
+        hb = c.m.recv_match(type="HEARTBEAT", blocking=True, timeout=0.05)
+        if hb is not None and hb.get_srcComponent() == 1:
+            return hb
+    raise AssertionError(f"no HEARTBEAT within {seconds} s")
+
+
 def wait_for(emu, cond, seconds: float, c: Client | None = None) -> None:
     end = time.monotonic() + seconds
     while not cond():
@@ -208,8 +221,7 @@ def test_offboard_during_takeoff_flies_at_once_and_stays_offboard(make):
     st = emu.vehicle_state(0)
     assert st["mode"] == "OFFBOARD" and st["v"] == pytest.approx(15.0, abs=0.05)
     assert st["alt"] == pytest.approx(climb_alt, abs=0.5)  # vz = 0: the altitude where OFFBOARD took over
-    hb = c.recv(("HEARTBEAT",), cond=lambda h: h.get_srcComponent() == 1)
-    assert hb.custom_mode == PX4_OFFBOARD
+    assert heartbeat_while_streaming(c, mask=VEL_YAWRATE, vn=15.0).custom_mode == PX4_OFFBOARD
     c.close()
 
 
