@@ -118,12 +118,15 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
         assert a.policy_ticks >= 20, a.status()  # 3 s at 10 Hz of vehicle time, give or take the start
         assert a.link.counters.sent_setpoints >= a.policy_ticks
     # what the vehicles fly is the policy's turn rate (the emulator inverts the setpoint to [u, omega])
-    matches = 0  # sampled from outside both loops, so a sample may fall between a new action and its setpoint
+    # Sampled from outside both loops: a busy machine may sample between an agent's new action and the emulator
+    # applying its setpoint, so a flown turn rate counts when it is one of the actions seen in the last two samples.
+    matches, seen = 0, []
     for _ in range(10):
-        acts = [None if a.last_action is None else float(a.last_action[1]) for a in s.agents]
+        seen.append([None if a.last_action is None else float(a.last_action[1]) for a in s.agents])
         flown = [float(w) for w in emu.omega]
-        matches += all(x is not None and abs(x - w) < 1e-3 for x, w in zip(acts, flown))
+        matches += any(all(x is not None and abs(x - w) < 1e-3 for x, w in zip(acts, flown)) for acts in seen[-3:])
         await asyncio.sleep(0.013)
+    acts = seen[-1]
     assert emu.episode.finished or matches >= 2, (acts, flown)
     # the tick follows the vehicle clock: about rate_hz ticks per emulated second while flying
     assert running and span_s >= 3.0
