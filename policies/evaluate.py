@@ -23,6 +23,7 @@ import numpy as np
 from sim.seeds import EVAL_SEED_BASE, eval_slot_seeds
 from sim.contract import unscale_action
 from sim.env import BatchedSwarmEnv
+from sim.events import closest_pair
 from sim.metrics import EpisodeCollector
 from sim.policy_runtime import OnnxSwarmPolicy
 from sim.recorder import TrajectoryRecorder
@@ -149,12 +150,13 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
             stats.add(phys, filtered, live)
             if step == 0:
                 infeasible_at_start = (~filtered.feasible & live).any(axis=1)
-                spawn_closest = _closest_pair(env)
+                spawn_closest = closest_pair(env.leader, env.followers, env.follower_mask)
             phys = filtered.action
         res = env.step(unscale_action(phys, roles))
-        d = np.where(done, np.inf, res.info["min_pair_distance"])
-        closer = d < closest
-        closest[closer], closest_step[closer] = d[closer], step
+        if stats is not None:
+            d = np.where(done, np.inf, res.info["min_pair_distance"])
+            closer = d < closest
+            closest[closer], closest_step[closer] = d[closer], step
         recorder.record(res)
         if "episode" in res.info:
             ep = dict(res.info["episode"])
@@ -183,15 +185,6 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
     summary.update({"world": world, "seed": seed, "p_drop": p_drop, "drop_mode": drop_mode, "profile": policy.profile,
                     "eval_seed_base": EVAL_SEED_BASE, "safety": filter_doc})
     return summary, recorder.episodes
-
-
-def _closest_pair(env: BatchedSwarmEnv) -> np.ndarray:
-    """(E,) the smallest horizontal distance between two live vehicles of each slot now (inf: fewer than two)."""
-    pos = np.concatenate([env.leader[:, None, :2], env.followers[:, :, :2]], axis=1)
-    live = np.concatenate([np.ones((env.num_envs, 1), bool), env.follower_mask], axis=1)
-    d = np.linalg.norm(pos[:, :, None] - pos[:, None], axis=-1)
-    pair = live[:, :, None] & live[:, None] & ~np.eye(pos.shape[1], dtype=bool)
-    return np.where(pair, d, np.inf).reshape(env.num_envs, -1).min(axis=1)
 
 
 def format_table(rows: dict[str, dict[str, Any]]) -> str:

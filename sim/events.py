@@ -130,6 +130,11 @@ def step_events(
                       v_col, crowding, d_min, outcome)
 
 
+def closest_pair(leader: np.ndarray, followers: np.ndarray, fm: np.ndarray) -> np.ndarray:
+    """(...,) the smallest horizontal distance between two live vehicles now (inf: fewer than two)."""
+    return _separation(leader, followers, fm, None, None, 0.0, 0.0)[2]
+
+
 def _separation(leader, followers, fm, prev_leader, prev_followers, collision_radius: float, separation_radius: float):
     """Per-vehicle collision flags and crowding, and the step's smallest pair distance."""
     both = np.concatenate([leader[..., None, :2], followers[..., :2]], axis=-2)

@@ -11,6 +11,7 @@ import numpy as np
 
 from sim import rng
 from sim.contract import AIRSPACE_X, AIRSPACE_Y, DT
+from sim.events import closest_approach
 from sim.worlds import WorldConfig
 
 _CANDIDATES = 16  # rejection-sampling candidates per placed object; all 16 missing is < 1e-8 likely, then the first is clipped
@@ -48,13 +49,13 @@ def _course_clear(cx: np.ndarray, cy: np.ndarray, speed: np.ndarray, heading: np
                   horizon_s: float, distance: float) -> np.ndarray:
     """(K, C) candidates at (cx, cy) flying `heading` (K, C) at `speed` (K,): True where, every vehicle flying straight,
     none comes within `distance` of any of `placed` (K, P, 4: x, y, v, psi) in the next `horizon_s` seconds."""
-    vx, vy = speed[:, None] * np.cos(heading), speed[:, None] * np.sin(heading)
-    px, py = placed[..., 2] * np.cos(placed[..., 3]), placed[..., 2] * np.sin(placed[..., 3])
-    rx, ry = cx[:, :, None] - placed[:, None, :, 0], cy[:, :, None] - placed[:, None, :, 1]  # (K, C, P)
-    dvx, dvy = vx[:, :, None] - px[:, None], vy[:, :, None] - py[:, None]
-    dd = dvx * dvx + dvy * dvy
-    t = np.clip(np.where(dd > 0, -(rx * dvx + ry * dvy) / np.where(dd > 0, dd, 1.0), 0.0), 0.0, horizon_s)
-    return (np.hypot(rx + t * dvx, ry + t * dvy) >= distance).all(axis=-1)
+    start = np.stack([cx, cy], axis=-1)[:, :, None]  # (K, C, 1, 2)
+    run = speed[:, None] * horizon_s
+    end = start + np.stack([run * np.cos(heading), run * np.sin(heading)], axis=-1)[:, :, None]
+    p_start = placed[:, None, :, :2]  # (K, 1, P, 2)
+    p_run = placed[..., 2] * horizon_s
+    p_end = p_start + np.stack([p_run * np.cos(placed[..., 3]), p_run * np.sin(placed[..., 3])], axis=-1)[:, None]
+    return (closest_approach(start, end, p_start, p_end) >= distance).all(axis=-1)
 
 
 def spawn(world: WorldConfig, seeds: np.ndarray) -> Scenario:
