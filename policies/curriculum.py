@@ -27,7 +27,9 @@ class CurriculumConfig:
     # it as flown: episodes are not cut short by collisions the filter would prevent, and the policy can come to
     # rely on it) or "proposed" (the world flies the filtered action, the replay stores the policy's own with the
     # flown outcome and a penalty for the filter's change: Alshiekh et al. 2018, "Safe reinforcement learning via
-    # shielding", shield with punishment). A config that sets worlds but not this key gets "off" for every stage
+    # shielding", shield with punishment) or "fading" (each episode flies "flown" with a probability falling to 0
+    # over run.shield_fade_episodes; the stage's criteria judge only the episodes flown without the shield). A
+    # config that sets worlds but not this key gets "off" for every stage
     shield: tuple[str, ...] = ("off", "off", "off", "off", "off")
     window: int = 15
     sr_threshold: float = 0.9
@@ -61,7 +63,7 @@ class CurriculumManager:
 
     @property
     def shield(self) -> str:
-        """The current stage's training shield: "off", "flown" or "proposed"."""
+        """The current stage's training shield: "off", "flown", "proposed" or "fading"."""
         return self.cfg.shield[self.stage - 1]
 
     @property
@@ -82,9 +84,12 @@ class CurriculumManager:
         c = self.cfg
         return s["n"] >= c.window and s["sr"] >= c.sr_threshold and s["cv"] <= c.cv_threshold and s["fkr"] >= c.fkr_threshold
 
-    def record(self, success: bool, fkr: float, episode_return: float) -> bool:
-        """Add one finished training episode; True when this stage is done (criteria or cap)."""
-        self._window.append((float(success), float(fkr), float(episode_return)))
+    def record(self, success: bool, fkr: float, episode_return: float, judged: bool = True) -> bool:
+        """Add one finished training episode; True when this stage is done (criteria or cap). An episode that is not
+        `judged` counts towards the stage's cap but stays out of the criteria's window: a "fading" stage judges the
+        policy on the episodes it flew without the shield, since the shielded ones pass on the filter's merit."""
+        if judged:
+            self._window.append((float(success), float(fkr), float(episode_return)))
         while len(self._window) > self.cfg.window:
             self._window.popleft()
         self.stage_episodes += 1

@@ -313,8 +313,10 @@ class Trainer:
             # (decision) the CV criterion reads the leader's return: the mission's own signal. The team
             # return grows with episode length through the followers' per-step rewards, so its CV
             # measures how far the goal was, not how stable the policy is.
-            stage_done |= self.curriculum.record(bool(ep["success"][i]), float(ep["fkr"][i]), float(ep["return_leader"][i]))
-            if self.curriculum.shield == "fading":
+            fading = self.curriculum.shield == "fading"
+            stage_done |= self.curriculum.record(bool(ep["success"][i]), float(ep["fkr"][i]), float(ep["return_leader"][i]),
+                                                 judged=not (fading and self.shield_on[i]))
+            if fading:
                 self._draw_shield(i)
         self._ep_fh.flush()
         return stage_done and not self.curriculum_complete

@@ -2,6 +2,7 @@
 straight run reaches, checkpoints are atomic, and config errors name the file and the key."""
 
 import csv
+import io
 import json
 from pathlib import Path
 
@@ -347,7 +348,8 @@ def test_proposed_shield_replay_stores_the_policy_action_and_penalises_the_corre
 def test_fading_shield_flies_the_filter_only_where_the_episode_drew_it_and_fades_to_none(tmp_path):
     """A "fading" shield stage: environments whose episode drew the shield fly and store the filtered action, the
     others the policy's own; the draw's probability falls from 1 at the stage's start to 0 after
-    run.shield_fade_episodes episodes, and the draws survive a checkpoint. Followers stacked 4 m from the leader, so
+    run.shield_fade_episodes episodes, only the episodes flown without it enter the stage's criteria window, and the
+    draws survive a checkpoint. Followers stacked 4 m from the leader, so
     that the filter acts."""
     from policies.train import Trainer
 
@@ -377,6 +379,15 @@ def test_fading_shield_flies_the_filter_only_where_the_episode_drew_it_and_fades
         return hits / n
     assert share_drawn(0) == 1.0 and share_drawn(10) == 0.0 and share_drawn(25) == 0.0
     assert abs(share_drawn(5) - 0.5) < 0.05 and abs(share_drawn(8) - 0.2) < 0.04
+    # the stage's criteria judge the policy alone: shielded episodes count towards the cap, not into the window
+    trainer.curriculum.stage_episodes = 0
+    trainer.shield_on[:] = [True, True, False, True]
+    done = {"done": np.ones(4, bool), "success": np.ones(4, bool), "fkr": np.ones(4), "return_total": np.full(4, 50.0),
+            "return_leader": np.full(4, 50.0), "length": np.full(4, 300), "outcome": np.ones(4, int)}
+    trainer._ep_fh = io.StringIO()  # the episode log, opened by train() (not run here)
+    trainer._ep_csv, trainer.tb = csv.writer(trainer._ep_fh), None
+    trainer._episodes({"episode": done})
+    assert trainer.curriculum.stage_episodes == 4 and trainer.curriculum.window_stats()["n"] == 1
     trainer.shield_on[:] = [False, True, True, False]
     again = Trainer(cfg, tmp_path / "run2")
     again.restore(trainer.state())
