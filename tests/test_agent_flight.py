@@ -5,7 +5,6 @@ goes quiet holds; a flight controller that goes silent is detected; malformed bu
 from __future__ import annotations
 
 import asyncio
-import socket
 import tempfile
 import time
 from pathlib import Path
@@ -20,15 +19,10 @@ from swarm_bridge.bus import obs_key
 from swarm_bridge.keys import GROUND_ID, make_key_dir
 from swarm_bridge.payload import FLAG_UTC_CLOCK, HEADER, MAGIC, Mission
 from swarm_bridge.sitl.ground_station import GroundStation
+from swarm_bridge.ports import free_tcp_port
 
 POLICY = Path(__file__).parent / "data" / "policy_smoke"
 SPEED = 5.0  # emulated seconds per wall second: takeoff to 3 m and a few seconds of flight in a couple of seconds
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Swarm:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import socket
 
 import pytest
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
@@ -17,15 +16,10 @@ from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
 from sim.contract import LEADER, limits_for
 from sim.emulator import Emulator
+from swarm_bridge.ports import free_udp_port
 
 SPEED = 5.0
 FORWARD, YAW_SPEED_DEG = 12.0, 10.0  # m/s, deg/s (a right turn)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 async def first(gen, cond=lambda x: True, timeout=10.0):

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import stat
 import subprocess
 import sys
@@ -23,14 +22,9 @@ from swarm_bridge.freshness import FUTURE_SLACK_S, REANCHOR_S, Freshness
 from swarm_bridge.keys import GROUND_ID, KeyDirError, load_private_key, load_roster, make_key_dir
 from swarm_bridge.payload import Mission, ObsSample, encode_mission, encode_obs
 from swarm_bridge.sitl.ground_station import GroundStation
+from swarm_bridge.ports import free_tcp_port
 
 D = 9
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def wait_for(cond, timeout: float, what: str) -> None:

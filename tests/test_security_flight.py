@@ -6,7 +6,6 @@ the launcher's status line says who has not. (The spoofed leader: test_security_
 from __future__ import annotations
 
 import asyncio
-import socket
 import time
 from pathlib import Path
 
@@ -22,16 +21,11 @@ from swarm_bridge.keys import GROUND_ID, make_key_dir
 from swarm_bridge.payload import Mission, encode_mission
 from swarm_bridge.sitl.ground_station import GroundStation
 from swarm_bridge.sitl.launcher import waiting_for
+from swarm_bridge.ports import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "tests" / "data" / "policy_smoke"
 SPEED = 5.0
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class SignedSwarm:

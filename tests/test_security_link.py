@@ -25,17 +25,12 @@ from swarm_bridge.sitl.ground_station import GroundStation  # noqa: E402
 from swarm_bridge.transport import _signing_timestamp  # noqa: E402
 
 from pathlib import Path  # noqa: E402
+from swarm_bridge.ports import free_tcp_port, free_udp_port
 
 POLICY = Path(__file__).parent / "data" / "policy_smoke"
 SPEED = 5.0
 KEY = bytes(range(32))
 ARMED_STATES = (State.TAKING_OFF, State.PRESTREAM, State.READY)
-
-
-def free_port(kind=socket.SOCK_DGRAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Frames:
@@ -114,7 +109,7 @@ class FakeFlightController(threading.Thread):
 
 def agent_cfg(connect: str, **kw) -> AgentConfig:
     return AgentConfig(uav_id=1, role="leader", connect=connect, policy=str(POLICY), swarm="link",
-                       zenoh_listen=[f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"], altitude=3.0, **kw)
+                       zenoh_listen=[f"tcp/127.0.0.1:{free_tcp_port()}"], altitude=3.0, **kw)
 
 
 async def wait(cond, timeout: float, what: str, agent: Agent | None = None) -> None:
@@ -137,7 +132,7 @@ async def stop_agent(agent: Agent, task) -> None:
 
 @pytest.mark.parametrize("defence", ["fc_address", "signing"])
 async def test_a_fake_flight_controller_never_receives_an_arm(tmp_path, defence):
-    port = free_port()
+    port = free_udp_port()
     key_file = tmp_path / "link.key"
     key_file.write_text(KEY.hex())
     fakes = [FakeFlightController(port)]  # unsigned, and (with signing) one signing with the wrong key
@@ -171,7 +166,7 @@ async def test_a_fake_flight_controller_never_receives_an_arm(tmp_path, defence)
 
 
 async def test_junk_senders_receive_nothing():
-    port = free_port()
+    port = free_udp_port()
     emu = Emulator(world="world5", vehicles=1, bind_base=0, send_ports=[port], speed=SPEED, telemetry_hz=20.0, seed=4).start()
     agent = Agent(agent_cfg(f"udpin:127.0.0.1:{port}"))  # pinned to the first autopilot heartbeat: the emulator
     task = await run_agent(agent)
@@ -256,7 +251,7 @@ async def test_the_agent_refuses_unsigned_and_wrongly_signed_frames(tmp_path):
 async def test_a_flight_controller_reboot_is_caught_and_never_commanded(outage):
     emu = Emulator(world="world5", vehicles=1, bind_base=0, send_base=None, speed=SPEED, telemetry_hz=20.0, seed=6).start()
     port = emu.ready_info["vehicles"][0]["bind_port"]
-    hub = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    hub = f"tcp/127.0.0.1:{free_tcp_port()}"
     gs = GroundStation("link", listen=[hub])
     cfg = agent_cfg(f"udpout:127.0.0.1:{port}", link_timeout_s=1.0)
     cfg.zenoh_connect = [hub]

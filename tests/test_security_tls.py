@@ -9,7 +9,6 @@ import datetime
 import ipaddress
 import json
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -26,15 +25,10 @@ from swarm_bridge.bus import Bus, status_key, zenoh_config
 from swarm_bridge.keys import GROUND_ID, make_key_dir
 from swarm_bridge.payload import Mission
 from swarm_bridge.sitl.ground_station import GroundStation
+from swarm_bridge.ports import free_tcp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICY = ROOT / "tests" / "data" / "policy_smoke"
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Pki:

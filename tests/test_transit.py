@@ -4,7 +4,6 @@ filter see how old the state is, not only how long ago it arrived. Real Zenoh se
 
 from __future__ import annotations
 
-import socket
 import time
 
 import numpy as np
@@ -12,12 +11,7 @@ import numpy as np
 from swarm_bridge.bus import Bus
 from swarm_bridge.payload import FLAG_UTC_CLOCK, ObsSample
 from swarm_bridge.transit import LatenessTracker, utc_transit_ms
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from swarm_bridge.ports import free_tcp_port
 
 
 def send_until_heard(rx: Bus, tx: Bus, seq: list[int], stamp_ms: int, flags: int = 0) -> None:

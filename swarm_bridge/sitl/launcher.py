@@ -22,7 +22,6 @@ import functools
 import json
 import math
 import signal
-import socket
 import sys
 import tempfile
 import time
@@ -41,6 +40,7 @@ from swarm_bridge.safety import SafetyParams, add_filter_flags, filter_from_flag
 from swarm_bridge.bus import BusConfigError, zenoh_config
 from swarm_bridge.keys import GROUND_ID, KeyDirError, Roster, load_roster, make_key_dir
 from swarm_bridge.payload import Mission
+from swarm_bridge.ports import free_tcp_port
 from swarm_bridge.sitl.ground_station import GroundStation
 from swarm_bridge.sitl.procs import Child, ChildGroup
 from swarm_bridge.sitl.truthlog import TruthLog
@@ -75,12 +75,6 @@ def link_protocol(config_file: Path | None) -> str:
 
 class EpisodeError(RuntimeError):
     """An episode that could not be flown (a child died, nobody got ready); the message says what and where."""
-
-
-def free_tcp_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
 
 
 @dataclass
