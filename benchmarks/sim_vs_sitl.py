@@ -66,8 +66,9 @@ def main() -> None:
         starts = [v for r in recs.values() for v in r.get("start_speeds", [])]
         row = {"episodes": a.episodes, "sitl_episodes": sitl.get("episodes", 0), "sitl_errors": len(sitl.get("errors", [])),
                "sim_sr": sim["sr"], "sitl_sr": sitl.get("sr"), "sim_fkr": sim["fkr"], "sitl_fkr": sitl.get("fkr"),
-               "sr_gap_pp": 100.0 * (sitl.get("sr", float("nan")) - sim["sr"]),
-               "fkr_gap_pp": 100.0 * (sitl.get("fkr", float("nan")) - sim["fkr"]),
+               # rounded to 1e-9 pp: one episode of 20 is 5 pp, not 5.000000000000004 (0.75 - 0.8 in binary)
+               "sr_gap_pp": round(100.0 * (sitl.get("sr", float("nan")) - sim["sr"]), 9),
+               "fkr_gap_pp": round(100.0 * (sitl.get("fkr", float("nan")) - sim["fkr"]), 9),
                "outcome_agreement": float(np.mean(agree)) if agree else None,
                "sitl_start_speed_mean": float(np.mean(starts)) if starts else None,
                "sim_min_separation": sim["min_separation"], "sitl_min_separation": sitl.get("min_separation"),
