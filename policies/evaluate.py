@@ -28,6 +28,7 @@ from sim.metrics import EpisodeCollector
 from sim.policy_runtime import OnnxSwarmPolicy
 from sim.recorder import TrajectoryRecorder
 from sim.config_schema import one_line, refuse
+from sim.worlds import PAPER_WORLD_OVERRIDES
 from swarm_bridge.safety import InterventionStats, SafetyParams, add_filter_flags, filter_from_flags, filter_world
 
 eval_seeds = eval_slot_seeds
@@ -221,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--metrics-plot", help="bar chart PNG of SR/FKR/SMT with 95%% CIs (default: next to --plot)")
     ap.add_argument("--static-obstacles", action="store_true", help="override obstacle_motion = static")
     ap.add_argument("--paper-world", action="store_true",
-                    help="the paper's world: vehicle_collision_radius = separation_radius = 0 (docs/safety.md)")
+                    help="the paper's world: vehicle_collision_radius = separation_radius = follower_spawn_clear_s = 0 "
+                         "(docs/safety.md)")
     add_filter_flags(ap, "off", "every vehicle of every episode")
     args = ap.parse_args(argv)
     if args.episodes < 1:
@@ -239,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     worlds = [w for w in args.world.split(",") if w]
     overrides = {"obstacle_motion": "static"} if args.static_obstacles else {}
     if args.paper_world:
-        overrides |= {"vehicle_collision_radius": 0.0, "separation_radius": 0.0}
+        overrides |= PAPER_WORLD_OVERRIDES
     results: dict[str, dict[str, Any]] = {}
     trajectories: dict[str, list] = {}
     for w in worlds:

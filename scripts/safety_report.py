@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from policies.evaluate import evaluate, load_policy
+from sim.worlds import PAPER_WORLD_OVERRIDES
 from swarm_bridge.safety import SafetyParams
 
 BAR_SR, BAR_FKR, BAR_VCOL_SHARE, BAR_MEDIAN_SEP = 0.9, 0.8, 0.02, 8.0
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     policy = load_policy(a.policy)
     runs = {"safe_world_filter_off": ({}, None), "safe_world_filter_on": ({}, SafetyParams())}
     if a.paper_world:
-        runs = {"paper_world_filter_off": ({"vehicle_collision_radius": 0.0, "separation_radius": 0.0}, None)} | runs
+        runs = {"paper_world_filter_off": (dict(PAPER_WORLD_OVERRIDES), None)} | runs
     doc: dict = {}
     for name, (overrides, safety) in runs.items():
         t0 = time.monotonic()

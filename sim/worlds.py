@@ -97,6 +97,11 @@ class WorldConfig:
                 if (v := getattr(self, f.name)) is not None and f.name != "source"}
 
 
+# The keys that turn the safe world back into the paper's: no vehicle-to-vehicle collision, no crowding term, the
+# paper's spawn headings. `swarm-eval --paper-world` and scripts/safety_report.py apply exactly these.
+PAPER_WORLD_OVERRIDES: dict[str, float] = {"vehicle_collision_radius": 0.0, "separation_radius": 0.0,
+                                           "follower_spawn_clear_s": 0.0}
+
 _FIELDS = {f.name: f for f in dataclasses.fields(WorldConfig) if f.name != "source"}
 _AIRSPACE = {"x": AIRSPACE_X, "y": AIRSPACE_Y}
 

@@ -226,13 +226,14 @@ def test_an_agent_config_with_filter_settings_out_of_range_is_refused():
 def test_swarm_eval_lists_every_breach_of_d_safe_and_says_which_the_spawn_caused():
     """With the filter on, the evaluation names each episode whose closest approach fell below d_safe: the closest
     distance, its step, the closest pair at the spawn and whether the filter was infeasible on the first tick. Here
-    followers spawn on a thin ring with no spacing rule, so some start inside d_safe or on a collision course
-    closer than their turning circles allow. The list agrees with the episodes' own minimum separations."""
+    followers spawn on a thin ring with no spacing rule and no course check, so some start inside d_safe or on a
+    collision course closer than their turning circles allow. The list agrees with the episodes' own minimum separations."""
     from policies.evaluate import evaluate, load_policy
 
     summary, _ = evaluate(load_policy(str(ROOT / "policies" / "pretrained" / "acmasac")), "world5", 12, seed=0,
                           progress=False, safety=SafetyParams(),
-                          overrides={"follower_separation": 0.0, "follower_ring": (30.0, 32.0)})
+                          overrides={"follower_separation": 0.0, "follower_ring": (30.0, 32.0),
+                                     "follower_spawn_clear_s": 0.0})
     f, sep = summary["safety"], summary["min_separation"]
     breaches = f["breaches"]
     assert len(breaches) == sep["below_5m"] > 0  # d_safe is 5 m: the same episodes the separation summary counts

@@ -108,6 +108,22 @@ def test_radii_zero_is_the_papers_world():
     assert VEHICLE_COLLISION not in seen
 
 
+def test_the_paper_world_overrides_undo_every_safe_world_key():
+    """--paper-world (PAPER_WORLD_OVERRIDES) turns off each safe-world key the defaults turn on, and only those: the
+    result spawns exactly as a world with the spawn's course check off."""
+    from sim.scenario import spawn
+    from sim.worlds import PAPER_WORLD_OVERRIDES
+
+    safe = load_world("world5", follower_spawn_clear_s=2.0)
+    paper = safe.replace(**PAPER_WORLD_OVERRIDES)
+    assert all(getattr(safe, k) > 0 and getattr(paper, k) == 0 for k in PAPER_WORLD_OVERRIDES)
+    changed = {k for k, v in safe.to_dict().items() if paper.to_dict()[k] != v}
+    assert changed == set(PAPER_WORLD_OVERRIDES)
+    seeds = np.arange(64, dtype=np.uint64)
+    a, b = spawn(paper, seeds), spawn(load_world("world5", follower_spawn_clear_s=0.0), seeds)
+    assert np.array_equal(a.followers, b.followers) and not np.array_equal(a.followers, spawn(safe, seeds).followers)
+
+
 def test_default_worlds_are_the_safe_world():
     for name in ("world1", "world2", "world3", "world4", "world5", "world5_meanmatch"):
         w = load_world(name)

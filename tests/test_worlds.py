@@ -120,7 +120,7 @@ def test_spawn_clear_courses_keep_every_new_follower_off_a_collision_course():
         return bad
 
     seeds = np.arange(2000, dtype=np.uint64)
-    paper = spawn(load_world("world5"), seeds)
+    paper = spawn(load_world("world5", follower_spawn_clear_s=0.0), seeds)
     clear = spawn(load_world("world5", follower_spawn_clear_s=2.0), seeds)
     assert conflicts(paper, 2.0, 10.0).mean() > 0.05  # the paper's spawn: some pairs start on a collision course
     assert conflicts(clear, 2.0, 10.0).mean() < 0.002  # only where all 16 candidates failed (then the first is taken)
