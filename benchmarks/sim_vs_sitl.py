@@ -75,18 +75,25 @@ def main() -> None:
                "sim_vehicle_collisions": sim["collisions_by_cause"]["vehicle_collision"],
                "sitl_vehicle_collisions": sitl.get("collisions_by_cause", {}).get("vehicle_collision"),
                "sim_intervention_rate": (sim.get("safety") or {}).get("intervention_rate"),
-               "sitl_intervention_rate": (sitl.get("safety") or {}).get("intervention_rate")}
+               "sitl_intervention_rate": (sitl.get("safety") or {}).get("intervention_rate"),
+               # whether the machine kept up with --speed (swarm-sitl's timing): a starved SITL run measures the
+               # machine, not the gap, and cannot pass
+               "sitl_timing_ok": (sitl.get("timing") or {}).get("ok", False),
+               "sitl_max_slip_share": (sitl.get("timing") or {}).get("max_slip_share")}
         per_world[w] = row
         print(f"{w}: SR sim {row['sim_sr']:.3f} sitl {row['sitl_sr']:.3f} gap {row['sr_gap_pp']:+.1f} pp | "
               f"FKR sim {row['sim_fkr']:.3f} sitl {row['sitl_fkr']:.3f} gap {row['fkr_gap_pp']:+.1f} pp | "
               f"same outcome {row['outcome_agreement']:.2f} | min sep sim {row['sim_min_separation']['min']:.1f} m "
               f"sitl {(row['sitl_min_separation'] or {}).get('min') or float('nan'):.1f} m | {row['sitl_errors']} SITL errors | "
+              f"{'timing ok' if row['sitl_timing_ok'] else 'SITL FELL BEHIND its speed'} | "
               f"{time.monotonic() - t0:.0f} s elapsed", flush=True)
     doc = {"policy": a.policy, "episodes_per_world": a.episodes, "speed": a.speed, "seed": a.seed, "safety": a.safety,
            "max_sr_gap_pp": max(abs(r["sr_gap_pp"]) for r in per_world.values()),
            "max_fkr_gap_pp": max(abs(r["fkr_gap_pp"]) for r in per_world.values()),
            "bar_pp": 5.0, "worlds": per_world, "wall_s": round(time.monotonic() - t0, 1)}
-    doc["passes"] = doc["max_sr_gap_pp"] <= 5.0 and doc["max_fkr_gap_pp"] <= 5.0 and a.episodes >= 20
+    doc["sitl_timing_ok"] = all(r["sitl_timing_ok"] for r in per_world.values())
+    doc["passes"] = (doc["max_sr_gap_pp"] <= 5.0 and doc["max_fkr_gap_pp"] <= 5.0 and a.episodes >= 20
+                     and doc["sitl_timing_ok"])
     out.mkdir(parents=True, exist_ok=True)
     (out / "sim_vs_sitl.json").write_text(json.dumps(doc, indent=2))
     print(json.dumps(doc))

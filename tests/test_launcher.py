@@ -4,6 +4,7 @@ and leaves no child process and no port behind, on success and on Ctrl-C."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import signal
 import socket
@@ -81,6 +82,38 @@ def test_main_command_scores_plots_and_leaves_nothing_behind(tmp_path):
         assert port_free(port, socket.SOCK_STREAM), port
     for port in doc["ports"]["mavlink_udp"]:
         assert port_free(port, socket.SOCK_DGRAM), port
+    assert doc["timing"]["episodes_measured"] == 1 and rec["timing"]["emulated_s"] > 6.0  # 60 steps and the take-off
+
+
+def test_a_run_the_machine_could_not_keep_up_with_is_flagged(tmp_path):
+    """The emulator stopped for 1.5 s mid-flight (what a starved machine does to it): the run still scores, and says
+    in its summary, its last line and on stderr that its timing was not the flight stack's."""
+    out = tmp_path / "sitl"
+    p = subprocess.Popen(CMD + ["--world", "world1", "--episodes", "1", "--speed", "2", "--episode-steps", "120",
+                                "--no-plots", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        emulator = None
+        while time.monotonic() < deadline and emulator is None:
+            logs = list(out.glob("episodes/000_*/agent*.log"))
+            if any("-> flying" in f.read_text() for f in logs):
+                emulator = next(k for k in children_of(p.pid) if b"sim.emulator.cli" in Path(f"/proc/{k}/cmdline").read_bytes())
+            time.sleep(0.1)
+        assert emulator is not None, "swarm never flew"
+        os.kill(emulator, signal.SIGSTOP)
+        time.sleep(1.5)
+        os.kill(emulator, signal.SIGCONT)
+        stdout, stderr = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    doc = json.loads((out / "summary.json").read_text())
+    t = doc["timing"]
+    assert t["ok"] is False and t["episodes_behind"] == [0] and t["max_slip_share"] > 0.05, t
+    assert doc["records"][0]["timing"]["slipped_s"] >= 1.0
+    assert doc["episodes"] == 1  # scored all the same
+    assert json.loads(stdout.strip().splitlines()[-1])["timing_ok"] is False
+    assert "fell behind --speed 2 in 1 of 1 episode(s)" in stderr and "rerun with a lower --speed" in stderr
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

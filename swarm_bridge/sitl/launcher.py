@@ -73,6 +73,31 @@ def link_protocol(config_file: Path | None) -> str:
     return "tls" if cert else "tcp"
 
 
+# (decision) the share of an episode's wall time the emulator may drop before its timing no longer counts as the
+# flight stack's: it re-anchors its clock only when it falls 0.25 s behind (sim.emulator.emulator.SLIP_AFTER_S), so a
+# healthy run drops none, while a starved one (two trainings on a 2-core machine at --speed 3) dropped 40-80%
+SLIP_LIMIT_SHARE = 0.01
+
+
+def emulator_timing(log_path: Path, speed: float) -> dict[str, float] | None:
+    """The emulator's own account of its clock, from the "stopped" line it writes at exit: emulated seconds, wall
+    seconds it dropped because it fell behind (`slipped_s`) and their share of its wall time. None without one."""
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if line.startswith("{") and '"stopped"' in line:
+            try:
+                ev = json.loads(line)
+                emulated, slipped = float(ev["emulated_s"]), float(ev["slipped_s"])
+            except (ValueError, KeyError, TypeError):
+                return None
+            wall = emulated / speed + slipped
+            return {"emulated_s": emulated, "slipped_s": slipped, "slip_share": slipped / wall if wall > 0 else 0.0}
+    return None
+
+
 class EpisodeError(RuntimeError):
     """An episode that could not be flown (a child died, nobody got ready); the message says what and where."""
 
@@ -123,13 +148,14 @@ class EpisodeResult:
     start_speeds: list[float] = field(default_factory=list)
     safety: dict[str, int] = field(default_factory=dict)  # the agents' filter counts, summed: ticks, interventions, infeasible
     agent_states: dict[str, dict] = field(default_factory=dict)  # each agent's last status, abridged
+    timing: dict[str, float] | None = None  # the emulator's clock (emulator_timing)
     extra: dict[str, Any] = field(default_factory=dict)  # what a subclass adds (swarm_bridge.sitl.netsitl)
 
     def to_dict(self) -> dict[str, Any]:
         d = {"index": self.index, "seed": self.seed, "wall_s": round(self.wall_s, 2), "error": self.error,
              "agents_held": self.agents_held, "agent_failsafes": self.agent_failsafes,
              "start_speeds": [round(v, 2) for v in self.start_speeds], "safety": self.safety,
-             "agent_states": self.agent_states, **self.extra}
+             "agent_states": self.agent_states, "timing": self.timing, **self.extra}
         if self.record is not None:
             d.update(self.record.to_dict())
         return d
@@ -330,6 +356,7 @@ class SitlRun:
                                      ("state", "reason", "t_ms", "policy_ticks", "masked", "leader_heard")} for i in ids}
             self.children.stop(agents)
             self.children.stop([emu], sig=signal.SIGINT)
+            timing = emulator_timing(emu.log_path, o.speed) if emu.log_path is not None else None
             truth.poll()
             if not truth.steps:
                 raise EpisodeError("the episode never started (no step in the truth log)")
@@ -338,7 +365,7 @@ class SitlRun:
                 self._plot(truth, record, ep_dir)
             return EpisodeResult(index, seed, record, time.monotonic() - t0, agents_held=held,
                                  agent_failsafes=failsafes, start_speeds=start_speeds, safety=safety,
-                                 agent_states=agent_states, extra=self._episode_extra(index))
+                                 agent_states=agent_states, timing=timing, extra=self._episode_extra(index))
         except EpisodeError as exc:
             return EpisodeResult(index, seed, None, time.monotonic() - t0, error=str(exc), extra=self._episode_extra(index))
         finally:
@@ -381,7 +408,14 @@ class SitlRun:
             self.gs.close()
             if self._key_tmp is not None:
                 self._key_tmp.cleanup()
-        return self._summary(results, time.monotonic() - t0)
+        doc = self._summary(results, time.monotonic() - t0)
+        t = doc["timing"]
+        if t["episodes_behind"]:  # said even with --quiet: the figures above do not describe the flight stack
+            print(f"swarm-sitl: warning: this machine fell behind --speed {o.speed:g} in {len(t['episodes_behind'])} "
+                  f"of {len(results)} episode(s) (the emulator dropped up to {t['max_slip_share']:.0%} of its wall "
+                  "time), so the agents did not fly on the flight stack's timing; rerun with a lower --speed or on a "
+                  "quieter machine", file=sys.stderr, flush=True)
+        return doc
 
     def swarm_name(self, index: int, seed: int) -> str:
         return self.roster.swarm if self.roster is not None else f"sitl-{index}-{seed}"
@@ -393,6 +427,10 @@ class SitlRun:
         counts = {k: sum(r.safety.get(k, 0) for r in results) for k in ("ticks", "interventions", "infeasible")}
         doc["safety"] = {"enabled": o.safety == "on", **counts, "params": asdict(o.safety_params),
                          "intervention_rate": counts["interventions"] / counts["ticks"] if counts["ticks"] else 0.0}
+        shares = [r.timing["slip_share"] for r in results if r.timing is not None]
+        late = [r.index for r in results if r.timing is not None and r.timing["slip_share"] > SLIP_LIMIT_SHARE]
+        doc["timing"] = {"slip_limit_share": SLIP_LIMIT_SHARE, "max_slip_share": max(shares, default=None),
+                         "episodes_measured": len(shares), "episodes_behind": late, "ok": bool(shares) and not late}
         doc.update({"world": self.world.name, "seed": o.seed, "policy": str(o.policy), "profile": self.manifest.profile,
                     "speed": o.speed, "flavour": o.flavour, "setpoint": o.setpoint, "tracking_tau": o.tracking_tau, "mode": "sitl",
                     "airframe": o.airframe, "dynamics": list(o.dynamics),
@@ -525,6 +563,7 @@ def main(argv: list[str] | None = None) -> int:
     line = {k: doc.get(k) for k in ("world", "episodes", "sr", "fkr", "smt", "mean_success_length")}
     line["min_separation_min"] = (doc.get("min_separation") or {}).get("min")
     line["intervention_rate"] = doc["safety"]["intervention_rate"]
+    line["timing_ok"] = doc["timing"]["ok"]
     print(json.dumps(line), flush=True)
     return 1 if doc["errors"] or not doc.get("episodes") else 0
 
