@@ -30,7 +30,7 @@ from swarm_bridge.bus import obs_key, status_key
 from swarm_bridge.keys import GROUND_ID, make_key_dir
 from swarm_bridge.payload import Mission, ObsSample, encode_obs, encode_status
 from swarm_bridge.sitl.ground_station import GroundStation
-from swarm_bridge.sitl.launcher import free_tcp_port
+from swarm_bridge.ports import free_tcp_port
 from swarm_bridge.sitl.procs import ChildGroup
 
 POLICY = Path(__file__).resolve().parent.parent / "tests" / "data" / "policy_smoke"

@@ -32,6 +32,15 @@ def sim_side(policy_dir: str, world: str, episodes: int, seed: int, safety: bool
     return summary, [t.outcome_name for t in trajs]
 
 
+def _timing_word(timing: dict) -> str:
+    """swarm-sitl's timing verdict in a few words: ok, behind its speed, or not measured."""
+    if timing.get("episodes_behind"):
+        return "SITL FELL BEHIND its speed"
+    if timing.get("episodes_unmeasured") or not timing.get("episodes_measured"):
+        return "SITL timing not measured"
+    return "timing ok"
+
+
 def sitl_side(policy_dir: str, world: str, episodes: int, seed: int, speed: float, out: Path, safety: bool) -> dict:
     cmd = [sys.executable, "-m", "swarm_bridge.sitl.launcher", "--world", world, "--policy", policy_dir, "--episodes",
            str(episodes), "--seed", str(seed), "--speed", str(speed), "--out", str(out), "--no-plots",
@@ -85,7 +94,7 @@ def main() -> None:
               f"FKR sim {row['sim_fkr']:.3f} sitl {row['sitl_fkr']:.3f} gap {row['fkr_gap_pp']:+.1f} pp | "
               f"same outcome {row['outcome_agreement']:.2f} | min sep sim {row['sim_min_separation']['min']:.1f} m "
               f"sitl {(row['sitl_min_separation'] or {}).get('min') or float('nan'):.1f} m | {row['sitl_errors']} SITL errors | "
-              f"{'timing ok' if row['sitl_timing_ok'] else 'SITL FELL BEHIND its speed'} | "
+              f"{_timing_word(sitl.get('timing') or {})} | "
               f"{time.monotonic() - t0:.0f} s elapsed", flush=True)
     doc = {"policy": a.policy, "episodes_per_world": a.episodes, "speed": a.speed, "seed": a.seed, "safety": a.safety,
            "max_sr_gap_pp": max(abs(r["sr_gap_pp"]) for r in per_world.values()),

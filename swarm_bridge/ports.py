@@ -4,8 +4,10 @@ A port found by binding to port 0 and closing again comes from the kernel's ephe
 kernel hands out as the source port of every outgoing connection. Between the pick and the child's own bind, one of
 the many connections a swarm opens (six agents dialling the hub, the ground station, the next episode) can take it,
 and the child then fails with "Address already in use". A port below that range is never given to an outgoing
-connection, so the only way to lose it is another listener, which the bind test here rules out at the time of the
-pick."""
+connection, so it can only be lost to another listener. The bind test rules out one that holds it at the time of
+the pick, and this process never hands out the same port twice (a launcher picks every agent's port before any of
+them binds); the port is not held, so another process picking the same one at the same moment can still collide,
+one chance in about 12 000 per pair here."""
 from __future__ import annotations
 
 import random
@@ -15,6 +17,7 @@ from pathlib import Path
 EPHEMERAL_RANGE_FILE = Path("/proc/sys/net/ipv4/ip_local_port_range")
 LOWEST_PORT = 20000  # below it live well-known and registered services (MAVLink 14550, Zenoh 7447, ...)
 _rng = random.SystemRandom()
+_handed_out: set[tuple[int, int]] = set()  # (port, kind) pairs this process gave out: never twice
 
 
 def ephemeral_range() -> tuple[int, int]:
@@ -42,7 +45,8 @@ def free_port(host: str = "127.0.0.1", kind: int = socket.SOCK_STREAM, tries: in
     if first - LOWEST_PORT >= 1000:
         for _ in range(tries):
             port = _rng.randrange(LOWEST_PORT, first)
-            if _bindable(host, port, kind):
+            if (port, kind) not in _handed_out and _bindable(host, port, kind):
+                _handed_out.add((port, kind))
                 return port
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind((host, 0))

@@ -3,7 +3,6 @@ round trips, version refusal, malformed input counted, freshest-sample table wit
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 import struct
 import time
@@ -15,12 +14,7 @@ from swarm_bridge.bus import Bus, obs_key
 from swarm_bridge.payload import (HEADER, Mission, ObsSample, PayloadError, decode_mission, decode_obs,
                                   decode_status, encode_mission, encode_obs, encode_status)
 from swarm_bridge.sitl.ground_station import GroundStation
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from swarm_bridge.ports import free_tcp_port
 
 
 def test_obs_round_trip_is_exact_and_compact():

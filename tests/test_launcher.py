@@ -110,6 +110,7 @@ def test_a_run_the_machine_could_not_keep_up_with_is_flagged(tmp_path):
     doc = json.loads((out / "summary.json").read_text())
     t = doc["timing"]
     assert t["ok"] is False and t["episodes_behind"] == [0] and t["max_slip_share"] > 0.05, t
+    assert t["episodes_measured"] == 1 and t["episodes_unmeasured"] == []
     assert doc["records"][0]["timing"]["slipped_s"] >= 1.0
     assert doc["episodes"] == 1  # scored all the same
     assert json.loads(stdout.strip().splitlines()[-1])["timing_ok"] is False

@@ -15,15 +15,10 @@ import time
 
 import pytest
 
+from swarm_bridge.ports import free_udp_port
 from swarm_bridge.sitl.impair import Impairment, ImpairmentError, LinkSpec, Relay, zenoh_class
 
 BEST_EFFORT, RELIABLE = 0x05, 0x25  # a Zenoh FRAME header without / with its R flag
-
-
-def _free_udp() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _datagram(kind: int, n: int) -> bytes:
@@ -66,7 +61,7 @@ def relay_link():
     def make(imp: Impairment, time_scale: float = 1.0):
         router = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         router.bind(("127.0.0.1", 0))
-        port = _free_udp()
+        port = free_udp_port()
         relay = Relay([LinkSpec("v1", ("127.0.0.1", port), router.getsockname(), imp, seed=7)], time_scale)
         t = threading.Thread(target=relay.serve, daemon=True)
         t.start()
@@ -133,7 +128,7 @@ def test_the_way_back_is_impaired_too(relay_link):
 def test_the_relay_process_switches_on_and_off_by_signal(tmp_path):
     router = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     router.bind(("127.0.0.1", 0))
-    port = _free_udp()
+    port = free_udp_port()
     spec = tmp_path / "links.json"
     spec.write_text(json.dumps([LinkSpec("v1", ("127.0.0.1", port), router.getsockname(), Impairment(loss=1.0)).to_json()]))
     p = subprocess.Popen([sys.executable, "-m", "swarm_bridge.sitl.impair", "--spec", str(spec), "--disabled"],

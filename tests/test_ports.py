@@ -9,10 +9,14 @@ from swarm_bridge import ports
 
 def test_ports_come_from_below_the_ephemeral_range_and_are_bindable():
     first, _ = ports.ephemeral_range()
+    room = first - ports.LOWEST_PORT >= 1000  # Linux's default range leaves 12 768 ports below it
     for kind, pick in ((socket.SOCK_STREAM, ports.free_tcp_port), (socket.SOCK_DGRAM, ports.free_udp_port)):
+        picked = set()
         for _ in range(20):
             port = pick()
-            assert ports.LOWEST_PORT <= port < first
+            assert (ports.LOWEST_PORT <= port < first) if room else port >= first
+            assert port not in picked  # never handed out twice
+            picked.add(port)
             with socket.socket(socket.AF_INET, kind) as s:
                 s.bind(("127.0.0.1", port))  # raises if the pick were taken
 
@@ -48,6 +52,6 @@ def test_no_room_below_the_ephemeral_range_falls_back_to_the_kernels_pick(tmp_pa
     monkeypatch.setattr(ports, "EPHEMERAL_RANGE_FILE", f)
     assert ports.ephemeral_range() == (20500, 60999)
     port = ports.free_tcp_port()
-    assert port >= 20500
+    assert not ports.LOWEST_PORT <= port < 20500  # not picked from the 500 ports below: the kernel's own pick
     monkeypatch.setattr(ports, "EPHEMERAL_RANGE_FILE", tmp_path / "missing")
     assert ports.ephemeral_range() == (32768, 60999)

@@ -294,6 +294,7 @@ class SitlRun:
         ep_dir.mkdir(parents=True, exist_ok=True)
         swarm = self.swarm_name(index, seed)
         ids: list[int] = []
+        emu: Child | None = None
         try:
             emu, info, truth = self._start_emulator(ep_dir, seed)
             keys = self._episode_keys(index, swarm, len(info["vehicles"]))
@@ -367,7 +368,13 @@ class SitlRun:
                                  agent_failsafes=failsafes, start_speeds=start_speeds, safety=safety,
                                  agent_states=agent_states, timing=timing, extra=self._episode_extra(index))
         except EpisodeError as exc:
-            return EpisodeResult(index, seed, None, time.monotonic() - t0, error=str(exc), extra=self._episode_extra(index))
+            # a failed episode keeps the emulator's clock account too: a starved machine is a common reason to fail
+            timing = None
+            if emu is not None and emu.log_path is not None:
+                self.children.stop([emu], sig=signal.SIGINT)
+                timing = emulator_timing(emu.log_path, o.speed)
+            return EpisodeResult(index, seed, None, time.monotonic() - t0, error=str(exc), timing=timing,
+                                 extra=self._episode_extra(index))
         finally:
             self.children.stop()
 
@@ -415,6 +422,10 @@ class SitlRun:
                   f"of {len(results)} episode(s) (the emulator dropped up to {t['max_slip_share']:.0%} of its wall "
                   "time), so the agents did not fly on the flight stack's timing; rerun with a lower --speed or on a "
                   "quieter machine", file=sys.stderr, flush=True)
+        if t["episodes_unmeasured"]:
+            print(f"swarm-sitl: warning: no clock account from the emulator for {len(t['episodes_unmeasured'])} of "
+                  f"{len(results)} episode(s) (it never started, or did not stop cleanly): their timing is unknown",
+                  file=sys.stderr, flush=True)
         return doc
 
     def swarm_name(self, index: int, seed: int) -> str:
@@ -429,8 +440,11 @@ class SitlRun:
                          "intervention_rate": counts["interventions"] / counts["ticks"] if counts["ticks"] else 0.0}
         shares = [r.timing["slip_share"] for r in results if r.timing is not None]
         late = [r.index for r in results if r.timing is not None and r.timing["slip_share"] > SLIP_LIMIT_SHARE]
+        unmeasured = [r.index for r in results if r.timing is None]
+        # ok only when every episode, failed ones included, has the emulator's account and none fell behind
         doc["timing"] = {"slip_limit_share": SLIP_LIMIT_SHARE, "max_slip_share": max(shares, default=None),
-                         "episodes_measured": len(shares), "episodes_behind": late, "ok": bool(shares) and not late}
+                         "episodes_measured": len(shares), "episodes_unmeasured": unmeasured, "episodes_behind": late,
+                         "ok": bool(shares) and not late and not unmeasured}
         doc.update({"world": self.world.name, "seed": o.seed, "policy": str(o.policy), "profile": self.manifest.profile,
                     "speed": o.speed, "flavour": o.flavour, "setpoint": o.setpoint, "tracking_tau": o.tracking_tau, "mode": "sitl",
                     "airframe": o.airframe, "dynamics": list(o.dynamics),
