@@ -356,8 +356,7 @@ class SitlRun:
             agent_states = {str(i): {k: statuses.get(i, {}).get(k) for k in
                                      ("state", "reason", "t_ms", "policy_ticks", "masked", "leader_heard")} for i in ids}
             self.children.stop(agents)
-            self.children.stop([emu], sig=signal.SIGINT)
-            timing = emulator_timing(emu.log_path, o.speed) if emu.log_path is not None else None
+            timing = self._stop_emulator(emu)
             truth.poll()
             if not truth.steps:
                 raise EpisodeError("the episode never started (no step in the truth log)")
@@ -369,14 +368,16 @@ class SitlRun:
                                  agent_states=agent_states, timing=timing, extra=self._episode_extra(index))
         except EpisodeError as exc:
             # a failed episode keeps the emulator's clock account too: a starved machine is a common reason to fail
-            timing = None
-            if emu is not None and emu.log_path is not None:
-                self.children.stop([emu], sig=signal.SIGINT)
-                timing = emulator_timing(emu.log_path, o.speed)
+            timing = self._stop_emulator(emu) if emu is not None else None
             return EpisodeResult(index, seed, None, time.monotonic() - t0, error=str(exc), timing=timing,
                                  extra=self._episode_extra(index))
         finally:
             self.children.stop()
+
+    def _stop_emulator(self, emu: Child) -> dict[str, float] | None:
+        """Stop the episode's emulator as Ctrl-C would (it then writes its clock account) and read that account."""
+        self.children.stop([emu], sig=signal.SIGINT)
+        return emulator_timing(emu.log_path, self.o.speed) if emu.log_path is not None else None
 
     def _plot(self, truth: TruthLog, record: EpisodeRecord, ep_dir: Path) -> None:
         try:
