@@ -5,6 +5,7 @@ goes quiet holds; a flight controller that goes silent is detected; malformed bu
 from __future__ import annotations
 
 import asyncio
+import re
 import tempfile
 import time
 from pathlib import Path
@@ -191,10 +192,16 @@ async def test_follower_holds_when_its_leader_stops_publishing(swarm_factory):
     leader, follower = s.agents
     leader.bus.close()  # the leader's bus dies; its vehicle flies on
     quiet_from_ms = follower.link.state.t_ms
+    # how old the follower already judged its leader's freshest sample (lateness included): on a loaded machine
+    # that can be half a second, and the second of grace counts from that sample, not from the close
+    already_ms = follower.bus.teammates[leader.cfg.uav_id].age_ms(quiet_from_ms)
     await s.wait(lambda: follower.state == State.HOLDING, 10, "the follower to hold")
     assert follower.reason.startswith("leader lost"), follower.reason
     held_after_ms = follower.link.state.t_ms - quiet_from_ms
-    assert 900 <= held_after_ms <= 1600, held_after_ms  # leader_lost_s of vehicle time, plus a tick or two
+    judged_s = float(re.search(r"no sample for ([0-9.]+) s", follower.reason).group(1))
+    assert 1.0 <= judged_s <= 1.6, follower.reason  # leader_lost_s of vehicle time, plus a tick or two
+    assert held_after_ms + already_ms >= 1000 - 50, (held_after_ms, already_ms)  # never before its leader was lost
+    assert held_after_ms <= 1600, held_after_ms  # and not long after
     await s.wait(lambda: s.emu.vehicle_state(1)["mode"] == "HOLD", 5, "the follower's vehicle in HOLD")
     assert leader.state == State.FLYING  # only the follower reacts
 
