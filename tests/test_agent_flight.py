@@ -110,9 +110,9 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
         if not emu.episode.finished:
             assert truth["mode"] == setpoint_mode and truth["v"] >= 10.0 - 1e-6, truth
         assert abs(truth["alt"] - (3.0 + i)) < 0.5, truth
-        # every one flew the policy for a good part of the 3 s (30 ticks at 10 Hz); a follower starts only once its
-        # leader's first sample is in, which on a starved machine took up to 1.5 s (15 ticks seen with two
-        # trainings on both cores); the rate itself is checked on the leader's ticks against the clock below
+        # every one flew the policy for a good part of the 3 s (30 ticks at 10 Hz): a follower starts only once it
+        # hears its leader, and a starved process ticks late (a follower with 15 was seen with two trainings on
+        # both cores); the rate itself is checked on the leader's ticks against the clock below
         assert a.policy_ticks >= 10, a.status()
         assert a.link.counters.sent_setpoints >= a.policy_ticks
     # what the vehicles fly is the policy's turn rate (the emulator inverts the setpoint to [u, omega])
