@@ -135,12 +135,13 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
         assert a.status()["signed_bus"] and a.bus.counters()["dropped"] == {}, a.bus.counters()
     assert set(s.gs.status) == {a.cfg.uav_id for a in s.agents}
     # every agent has the emulator's GPS time from SYSTEM_TIME and stamps its samples in it, so each teammate sample's
-    # age counts its whole transit (docs/bus.md, Staleness): here in one process, a few milliseconds at most
+    # age counts its whole transit (docs/bus.md, Staleness): here in one process, a few milliseconds when idle, and
+    # below a second of wall time (SPEED vehicle seconds) however starved; a wrong epoch or unit is off by far more
     for a in s.agents:
         assert a.link.state.utc_offset_ms == pytest.approx(emu.utc_epoch_us / 1000.0, abs=1.0)
         for tm in a.bus.teammates.values():
             assert tm.sample.flags & FLAG_UTC_CLOCK
-            assert 0.0 <= tm.late_ms < 500.0, tm.late_ms
+            assert 0.0 <= tm.late_ms < 1000.0 * SPEED, tm.late_ms
 
     s.gs.publish(Mission(2, "end", s.goal))
     await s.wait(lambda: all(a.state == State.HOLDING for a in s.agents), 30, "HOLDING")
@@ -159,7 +160,9 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
 
 
 async def test_malformed_bus_payloads_are_counted_and_ignored(swarm_factory):
-    s = swarm_factory(2, signed=False)  # the payload decoder's reasons; signed refusals: test_security_bus.py
+    # the payload decoder's reasons (signed refusals: test_security_bus.py); payloads, not staleness: a stall of this
+    # busy process must not make the follower hold
+    s = swarm_factory(2, signed=False, leader_lost_s=3.0, stale_s=1.0)
     await s.fly(1.0)
     leader, follower = s.agents
     before = follower.policy_ticks
@@ -186,25 +189,32 @@ async def test_malformed_bus_payloads_are_counted_and_ignored(swarm_factory):
     await s.wait(lambda: follower.policy_ticks >= before + 10, 10, "more policy ticks")
     assert follower.state == State.FLYING and leader.state == State.FLYING
     lead_sample = follower.bus.teammates[1].sample
-    assert np.isfinite(lead_sample.z).all() and lead_sample.z[0] == pytest.approx(s.emu.vehicle_state(0)["x"], abs=5)
+    x_now = s.emu.vehicle_state(0)["x"]
+    # the leader was where its sample says when it sent it: against where it is now, allow the sample's age (GPS
+    # time, the emulator's clock now against the sample's stamp) at 30 m/s, the speed ceiling
+    age_s = ((s.emu.utc_epoch_us // 1000 + int(s.emu.emu_time * 1000) - lead_sample.t_ms) & 0xFFFFFFFF) / 1000.0
+    assert lead_sample.flags & FLAG_UTC_CLOCK and age_s < 10.0, age_s
+    assert np.isfinite(lead_sample.z).all() and lead_sample.z[0] == pytest.approx(x_now, abs=5 + 30.0 * age_s)
 
 
 async def test_follower_holds_when_its_leader_stops_publishing(swarm_factory):
-    s = swarm_factory(2, leader_lost_s=1.0, stale_s=0.3)
+    # 3 s of grace: long against a stall of this busy process before the cut, which would hold the follower early
+    s = swarm_factory(2, leader_lost_s=3.0, stale_s=1.0)
     await s.fly(1.0)
     leader, follower = s.agents
+    assert follower.state == State.FLYING, follower.reason  # a hold before the cut would be a different failure
     leader.bus.close()  # the leader's bus dies; its vehicle flies on
     quiet_from_ms = follower.link.state.t_ms
-    # how old the follower already judged its leader's freshest sample (lateness included): on a loaded machine
-    # that can be half a second, and the second of grace counts from that sample, not from the close
-    already_ms = follower.bus.teammates[leader.cfg.uav_id].age_ms(quiet_from_ms)
     await s.wait(lambda: follower.state == State.HOLDING, 10, "the follower to hold")
     assert follower.reason.startswith("leader lost"), follower.reason
-    held_after_ms = follower.link.state.t_ms - quiet_from_ms
+    # the follower's own account, in its vehicle clock: how old it judged its leader's freshest sample when it held
+    # (lateness included), and so when it held; the test's polling notices the hold later, on a busy machine by
+    # hundreds of emulated milliseconds, so the time it reads is no measure
     judged_s = float(re.search(r"no sample for ([0-9.]+) s", follower.reason).group(1))
-    assert 1.0 <= judged_s <= 1.6, follower.reason  # leader_lost_s of vehicle time, plus a tick or two
-    assert held_after_ms + already_ms >= 1000 - 50, (held_after_ms, already_ms)  # never before its leader was lost
-    assert held_after_ms <= 1600, held_after_ms  # and not long after
+    assert 3.0 <= judged_s <= 3.6, follower.reason  # held at leader_lost_s of vehicle time, plus a tick or two
+    last = follower.bus.teammates[leader.cfg.uav_id]
+    held_at_ms = last.arrived_ms + judged_s * 1000.0 - last.late_ms
+    assert held_at_ms - quiet_from_ms <= 3600, (held_at_ms, quiet_from_ms)  # within that of the cut, not long after
     await s.wait(lambda: s.emu.vehicle_state(1)["mode"] == "HOLD", 5, "the follower's vehicle in HOLD")
     assert leader.state == State.FLYING  # only the follower reacts
 

@@ -64,19 +64,24 @@ def test_bus_keeps_the_freshest_sample_masks_stale_and_counts_malformed():
     b = Bus("bt", 2, 7, vehicle_clock=lambda: 0.0, listen=[f"tcp/127.0.0.1:{free_tcp_port()}"], connect=[hub]).open()
     try:
         deadline = time.monotonic() + 10
+        probe = 0  # a new seq each time: a probe delivered late must not count as out of order
         while 2 not in a.teammates:
             assert time.monotonic() < deadline, "no sample over the bus"
-            b.publish_obs(ObsSample(2, 1, 1, 0, np.arange(7, dtype=np.float32)))
+            probe += 1
+            b.publish_obs(ObsSample(2, 1, probe, 0, np.arange(7, dtype=np.float32)))
             time.sleep(0.05)
-        for seq in (5, 6, 4):  # 4 arrives late: out of order, dropped
-            b.publish_obs(ObsSample(2, 1, seq, 0, np.full(7, seq, np.float32)))
+        while a.teammates[2].sample.seq != probe:  # every probe in before the ordered ones
+            assert time.monotonic() < deadline, "the probes did not arrive"
+            time.sleep(0.02)
+        for seq in (probe + 5, probe + 6, probe + 4):  # the third arrives late: out of order, dropped
+            b.publish_obs(ObsSample(2, 1, seq, 0, np.full(7, seq - probe, np.float32)))
         gs.put_raw(obs_key("bt", 2), b"garbage")
         gs.put_raw(obs_key("bt", 2), encode_obs(ObsSample(2, 1, 99, 0, np.zeros(9, np.float32))))  # wrong dim
         gs.put_raw(obs_key("bt", "x"), encode_obs(ObsSample(2, 1, 99, 0, np.zeros(7, np.float32))))  # bad key
         while sum(a.counters()["dropped"].values()) < 4:
             assert time.monotonic() < deadline, a.counters()
             time.sleep(0.02)
-        assert a.teammates[2].sample.seq == 6 and a.teammates[2].sample.z[0] == 6
+        assert a.teammates[2].sample.seq == probe + 6 and a.teammates[2].sample.z[0] == 6
         assert a.counters()["dropped"] == {"out_of_order": 1, "short": 1, "dim": 1, "key": 1}
         assert [t.sample.uav_id for t in a.fresh(clock["ms"] + 400, 500)] == [2]
         assert a.fresh(clock["ms"] + 600, 500) == []  # older than the bound on the receiver's vehicle clock: masked

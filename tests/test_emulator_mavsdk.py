@@ -72,17 +72,24 @@ async def test_mavsdk_flies_offboard_body_velocity(flavour, url_kind):
             await off.set_velocity_body(VelocityBodyYawspeed(FORWARD, 0.0, 0.0, YAW_SPEED_DEG))
             await off.start()
             await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD)
-            await asyncio.sleep(0.2)  # 1 s emulated: 10 -> 12 m/s takes 2/3 s at the leader's 3 m/s^2
-            # telemetry moves as the unicycle does: speed as commanded, velocity along the heading, heading
-            # turning at the commanded yaw speed (rates from the emulated ATTITUDE timestamps)
+            # telemetry moves as the unicycle does: speed as commanded (10 -> 12 m/s takes 2/3 s at the leader's
+            # 3 m/s^2), velocity along the heading, heading turning at the commanded yaw speed (rates from the
+            # emulated ATTITUDE timestamps)
+            speed = lambda v: math.hypot(v.north_m_s, v.east_m_s)  # noqa: E731
+            await first(tel.subscribe_velocity_ned(), lambda v: abs(speed(v) - FORWARD) < 0.05)
+            # the velocity read between two attitudes (each subscription a new stream through mavsdk_server, which a
+            # busy machine delays by emulated tenths of a second): its course lies between their headings
             a = await first(tel.subscribe_attitude_euler())
             vel = await first(tel.subscribe_velocity_ned())
+            a_after = await first(tel.subscribe_attitude_euler())
             await asyncio.sleep(0.3)
             b = await first(tel.subscribe_attitude_euler())
-            assert math.hypot(vel.north_m_s, vel.east_m_s) == pytest.approx(FORWARD, abs=0.05)
+            assert speed(vel) == pytest.approx(FORWARD, abs=0.05)
             assert abs(vel.down_m_s) < 0.01
             course = math.degrees(math.atan2(vel.east_m_s, vel.north_m_s))
-            assert math.remainder(course - a.yaw_deg, 360) == pytest.approx(0.0, abs=YAW_SPEED_DEG * 0.2)
+            turned = math.remainder(a_after.yaw_deg - a.yaw_deg, 360)  # a right turn: >= 0
+            # (1 degree either side: 0.1 s of the turn, a stream period or two of emulated time)
+            assert -1.0 <= math.remainder(course - a.yaw_deg, 360) <= turned + 1.0, (a.yaw_deg, course, a_after.yaw_deg)
             dt = (b.timestamp_us - a.timestamp_us) / 1e6
             assert dt > 0.5
             rate = math.remainder(b.yaw_deg - a.yaw_deg, 360) / dt

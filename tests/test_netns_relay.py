@@ -96,7 +96,9 @@ def test_loss_hits_the_best_effort_class_only_and_the_delay_is_in_vehicle_time(r
 
 
 def test_jitter_and_reorder_reorder_best_effort_datagrams_never_reliable_ones(relay_link):
-    relay, router, client = relay_link(Impairment(delay_ms=40.0, jitter_ms=30.0, reorder=0.2))
+    # a delay far above any scheduling hiccup, so that "went at once" (< 100 ms) and "waited" (>= 270 ms) cannot mix
+    # on a loaded machine, where a thread may sleep tens of milliseconds late
+    relay, router, client = relay_link(Impairment(delay_ms=300.0, jitter_ms=30.0, reorder=0.2))
     rx = Receiver(router)
     for n in range(400):
         client.send(_datagram(BEST_EFFORT if n % 2 else RELIABLE, n))
@@ -106,8 +108,9 @@ def test_jitter_and_reorder_reorder_best_effort_datagrams_never_reliable_ones(re
     rel = [g[1] for g in got if g[0] == RELIABLE]
     assert sorted(be) == list(range(1, 400, 2)) and be != sorted(be)  # all there, not in order
     assert rel == list(range(0, 400, 2))
-    fast = [g for g in got if g[0] == BEST_EFFORT and g[2] < 0.008]
-    assert 20 <= len(fast) <= 65, len(fast)  # about 20 % skipped the delay (reorder), the rest waited 10..70 ms
+    fast = [g for g in got if g[0] == BEST_EFFORT and g[2] < 0.1]
+    assert 20 <= len(fast) <= 65, len(fast)  # about 20 % skipped the delay (reorder), the rest waited 270..330 ms
+    assert all(g[2] >= 0.27 for g in got if g[0] == BEST_EFFORT and g[2] >= 0.1)
     assert relay.stats()["links"]["v1"]["to_router"]["reordered"] == len(fast)
 
 
