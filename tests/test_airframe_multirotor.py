@@ -332,16 +332,20 @@ def test_tracking_compensation_cancels_the_velocity_lag(make):
         lp = c.recv(("LOCAL_POSITION_NED",))
         t0 = t_next = lp.time_boot_ms / 1000.0
         v0 = math.hypot(lp.vx, lp.vy)
-        gaps = []
-        while True:
-            lp = c.recv(("LOCAL_POSITION_NED",))
-            t = lp.time_boot_ms / 1000.0
+        gaps, done = [], False
+        while not done:
+            # every sample counts towards the gaps, but the loop acts on the newest only, as the agent does: a test
+            # thread that fell behind the 50 Hz stream would otherwise steer by the past and measure itself
+            queued = [c.recv(("LOCAL_POSITION_NED",))]
+            while (m := c.m.recv_match(type="LOCAL_POSITION_NED", blocking=False)) is not None:
+                queued.append(m)
+            for lp in queued:
+                t = lp.time_boot_ms / 1000.0
+                if t - t0 > 1.5:
+                    gaps.append(v0 + u * (t - t0) - math.hypot(lp.vx, lp.vy))  # the unicycle's speed ramp minus the vehicle's
+                done = done or t - t0 > 3.0
             v = math.hypot(lp.vx, lp.vy)
-            if t - t0 > 1.5:
-                gaps.append(v0 + u * (t - t0) - v)  # the unicycle's speed ramp minus the vehicle's
-            if t - t0 > 3.0:
-                break
-            if t >= t_next:
+            if not done and t >= t_next:
                 sp = to_setpoint("velocity", v, psi, u, 0.0, LEADER, 20.0, 20.0, tracking_tau=comp,
                                  velocity_ne=(lp.vx, lp.vy))
                 c.setpoint(mask=VEL_YAWRATE, vn=sp.vn, ve=sp.ve)

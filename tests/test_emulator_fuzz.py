@@ -98,6 +98,7 @@ def test_fuzz_is_dropped_counted_and_telemetry_stays_true(flavour):
         benign = packer.param_request_list_encode(1, 1).pack(packer)
         wrong_target = {hostile[-3], hostile[-4]}  # the frames addressed to sysid 7 and 9
         sent_wrong_target = 0
+        read_before = emu.counters()["datagrams"]
         for k in range(1500):
             pick = k % 4
             if pick == 0:  # random bytes, sometimes with a MAVLink 2 magic in front
@@ -118,8 +119,12 @@ def test_fuzz_is_dropped_counted_and_telemetry_stays_true(flavour):
                 data = rng.choice(hostile)
             attacker.sendto(data, ("127.0.0.1", port))
             sent_wrong_target += data in wrong_target
-            if k % 50 == 0:
-                time.sleep(0.005)  # let the loop breathe, as real traffic would
+            if k % 50 == 49:
+                # let the emulator read the burst before the next (up to 2 s): a starved emulator thread would
+                # otherwise let the socket's buffer overflow, and the kernel, not the emulator, would drop the rest
+                deadline = time.monotonic() + 2.0
+                while emu.counters()["datagrams"] < read_before + k + 1 and time.monotonic() < deadline:
+                    time.sleep(0.005)
         attacker.close()
         time.sleep(0.3)
 

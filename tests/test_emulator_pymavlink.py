@@ -72,6 +72,17 @@ class Client:
             self.drain()
             time.sleep(0.02)
 
+    def idle_until(self, cond, seconds: float) -> bool:
+        """idle() until cond() holds (True) or `seconds` of wall time pass (False): for what takes emulated time, which
+        a busy machine stretches (the emulator drops wall time it could not keep up with)."""
+        end = time.monotonic() + seconds
+        while not cond():
+            if time.monotonic() >= end:
+                return False
+            self.drain()
+            time.sleep(0.02)
+        return True
+
     def drain(self):
         while (msg := self.m.recv_match(blocking=False)) is not None:
             if msg.get_type() == "STATUSTEXT":
@@ -248,8 +259,8 @@ def test_px4_offboard_loss_fails_over_to_hold(make):
     c.recv(("HEARTBEAT",), timeout=3.0, cond=lambda h: h.custom_mode == PX4_HOLD)
     assert 0.8 < time.monotonic() - t0 < 2.5
     assert any("Failsafe" in t for t in c.texts)
-    time.sleep(0.6)  # 6 s emulated: braked to a hover
-    assert emu.vehicle_state(0)["v"] == 0.0
+    assert c.idle_until(lambda: emu.vehicle_state(0)["v"] == 0.0, 5.0), emu.vehicle_state(0)  # braked to a hover
+    assert emu.vehicle_state(0)["mode"] == "HOLD"
 
 
 def test_ardupilot_guided_timeout_brakes_in_guided(make):
@@ -261,9 +272,9 @@ def test_ardupilot_guided_timeout_brakes_in_guided(make):
     take_off(c, "ardupilot", emu)
     c.stream(0.3, mask=VEL_YAWRATE, vn=12.0)
     assert emu.vehicle_state(0)["v"] >= 10.0
-    c.idle(1.2)
+    assert c.idle_until(lambda: emu.vehicle_state(0)["v"] == 0.0, 5.0), emu.vehicle_state(0)  # braked...
     st = emu.vehicle_state(0)
-    assert st["mode"] == "GUIDED" and st["v"] == 0.0
+    assert st["mode"] == "GUIDED"  # ...in GUIDED, as ArduPilot's guided timeout does
     assert any("timed out" in t for t in c.texts)
 
 

@@ -266,9 +266,9 @@ async def test_a_flight_controller_reboot_is_caught_and_never_commanded(outage):
         emu.stop()
         if outage == "after_link_loss":
             await wait(lambda: agent.state == State.LINK_LOST, 10, "LINK_LOST", agent)
-        t0 = time.monotonic()
         emu2 = Emulator(world="world5", vehicles=1, bind_ports=[port], send_base=None, speed=SPEED, telemetry_hz=20.0,
                         seed=6).start()  # the same address and system id, a fresh boot
+        t0 = time.monotonic()  # from the new boot's first moment (building its world is no part of the detection)
         await wait(lambda: agent.state == State.FC_REBOOT, 5, "FC_REBOOT", agent)
         detected_s = time.monotonic() - t0
         assert detected_s <= 2.0, detected_s
