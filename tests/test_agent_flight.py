@@ -156,7 +156,8 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
         expected = ["wait_health", "arming", "taking_off"] + (["prestream"] if flavour == "px4" else []) + \
             ["ready", "engaging", "flying", "holding"]
         assert path[:len(expected)] == expected
-        assert s.gs.status[a.cfg.uav_id]["state"] == "holding"
+    await s.wait(lambda: all(s.gs.status[a.cfg.uav_id]["state"] == "holding" for a in s.agents), 10,
+                 "holding on every status key")
 
 
 async def test_malformed_bus_payloads_are_counted_and_ignored(swarm_factory):

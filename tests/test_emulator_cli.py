@@ -124,7 +124,14 @@ def test_exit_summary_carries_the_counters_of_the_run():
             gcs.sendto(mav.heartbeat_encode(6, 8, 0, 0, 0).pack(mav), ("127.0.0.1", port))
         gcs.sendto(b"\xfd\x09garbage", ("127.0.0.1", port))
         gcs.sendto(mav.command_long_encode(1, 1, 400, 0, float("nan"), 0, 0, 0, 0, 0, 0).pack(mav), ("127.0.0.1", port))
-        time.sleep(0.5)
+        # the arm command's answer: the emulator has read all 7 datagrams (a fixed sleep would be a guess on a busy
+        # machine)
+        gcs.settimeout(5.0)
+        deadline, acked = time.monotonic() + 10.0, False
+        while not acked:
+            assert time.monotonic() < deadline, "no COMMAND_ACK for the arm command"
+            data, _ = gcs.recvfrom(65535)
+            acked = any(m.get_type() == "COMMAND_ACK" and m.command == 400 for m in mav.parse_buffer(data) or [])
     p.send_signal(signal.SIGINT)
     assert p.wait(10) == 0
     c = json.loads(p.stderr.read().strip().splitlines()[-1])["counters"]
