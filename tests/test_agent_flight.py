@@ -108,7 +108,7 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
     for i, a in enumerate(s.agents):
         truth = emu.vehicle_state(i)
         if not emu.episode.finished:
-            assert truth["mode"] == setpoint_mode and truth["v"] >= 10.0 - 1e-6, truth
+            assert truth["mode"] == setpoint_mode and truth["v"] >= 10.0 - 1e-6, (truth, a.status())
         assert abs(truth["alt"] - (3.0 + i)) < 0.5, truth
         # every one flew the policy for a good part of the 3 s (30 ticks at 10 Hz): a follower starts only once it
         # hears its leader, and a starved process ticks late (a follower with 15 was seen with two trainings on
@@ -126,9 +126,15 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
         await asyncio.sleep(0.013)
     acts = seen[-1]
     assert emu.episode.finished or matches >= 2, (acts, flown)
-    # the tick follows the vehicle clock: about rate_hz ticks per emulated second while flying
-    assert running and span_s >= 3.0
-    assert ticks_at == pytest.approx(span_s * 10, rel=0.25, abs=3)
+    assert running and span_s >= 3.0 and ticks_at >= 10
+    # the tick follows the vehicle clock: rate_hz ticks per second of the leader's own clock (time_boot_ms as it has
+    # read it), over 2 s of it; against the emulator's episode clock instead, a busy process that has not yet read
+    # its last few hundred milliseconds of telemetry would look like one that ticks slowly
+    lead = s.agents[0]
+    ticks0, t0_ms = lead.policy_ticks, lead.link.state.t_ms  # read together: the agents run on this event loop
+    await s.wait(lambda: lead.link.state.t_ms - t0_ms >= 2000.0, 15, "2 s more of the leader's clock")
+    ticks1, t1_ms = lead.policy_ticks, lead.link.state.t_ms
+    assert ticks1 - ticks0 == pytest.approx((t1_ms - t0_ms) / lead.period_ms, abs=2), (ticks1 - ticks0, t1_ms - t0_ms)
     # each agent heard every teammate on the bus, every sample signed and verified
     for a in s.agents:
         assert set(a.bus.teammates) == {b.cfg.uav_id for b in s.agents} - {a.cfg.uav_id}
