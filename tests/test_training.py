@@ -218,7 +218,7 @@ def test_sigterm_checkpoints_and_exits_cleanly(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "policies.train", "--smoke", "--out", str(out), "--max-updates", "100000"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        end = time.monotonic() + 180  # a cold start (torch import, the world's first compile of its arrays) on a busy machine
+        end = time.monotonic() + 180  # a cold start (imports, replay warm-up, first updates) on a busy machine
         while not (out / "updates.csv").exists() or (out / "updates.csv").stat().st_size < 200:  # a few updates logged
             assert time.monotonic() < end and proc.poll() is None, "training did not start"
             time.sleep(0.2)
