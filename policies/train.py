@@ -35,7 +35,11 @@ from sim.worlds import load_world
 from swarm_bridge.safety import SafetyParams, filter_world_normalised
 
 CHECKPOINT = "checkpoint.pt"
-EPISODE_FIELDS = ("episode", "stage", "world", "updates", "transitions", "success", "fkr", "return", "length", "outcome", "wall_s")
+# shielded: the episode flew the training shield (its stage's shield not "off", and on a "fading" stage the episode's
+# draw); min_separation: its closest approach of two vehicles (m). Both were added after the first runs: an older
+# run's file gains them, empty for its earlier rows, when it is resumed (_open_logs).
+EPISODE_FIELDS = ("episode", "stage", "world", "updates", "transitions", "success", "fkr", "return", "length", "outcome", "wall_s",
+                  "shielded", "min_separation")
 
 
 def git_commit() -> str:
@@ -45,6 +49,24 @@ def git_commit() -> str:
     except (OSError, subprocess.SubprocessError):
         return "unknown"
 
+
+
+def _widen_csv(path: Path, fields: tuple[str, ...]) -> None:
+    """An existing log whose header is a leading part of `fields` (a run begun before columns were added) gets the
+    missing columns, empty in its rows, so that the rows appended now line up with its header. Written atomically."""
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    if not rows or tuple(rows[0]) == fields:
+        return
+    header = tuple(rows[0])
+    if header != fields[:len(header)]:
+        raise SystemExit(f"{path}: its columns {list(header)} are not those this trainer writes ({list(fields)}); "
+                         "resume it with the code that began it")
+    pad = [""] * (len(fields) - len(header))
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "w", newline="") as fh:
+        csv.writer(fh).writerows([list(fields)] + [r + pad for r in rows[1:]])
+    tmp.replace(path)
 
 class Trainer:
     """Owns the learner, the replay, the curriculum and the environments of one run folder."""
@@ -135,6 +157,8 @@ class Trainer:
     def _open_logs(self) -> None:
         path = self.out / "episodes.csv"
         new = not path.exists()
+        if not new:
+            _widen_csv(path, EPISODE_FIELDS)
         self._ep_fh = open(path, "a", newline="")
         self._ep_csv = csv.writer(self._ep_fh)
         if new:
@@ -300,11 +324,15 @@ class Trainer:
     def _episodes(self, info: dict) -> bool:
         ep = info["episode"]
         stage_done = False
+        fading = self.curriculum.shield == "fading"
         for i in np.flatnonzero(ep["done"]):
             self.episodes += 1
             ret = float(ep["return_total"][i])
+            shielded = self.curriculum.shield != "off" and (not fading or bool(self.shield_on[i]))  # before the next draw
+            sep = float(ep["min_separation"][i])
             row = (self.episodes, self.curriculum.stage, self.curriculum.world, self.updates, self.transitions, int(ep["success"][i]),
-                   round(float(ep["fkr"][i]), 4), round(ret, 2), int(ep["length"][i]), int(ep["outcome"][i]), round(self.wall_s, 1))
+                   round(float(ep["fkr"][i]), 4), round(ret, 2), int(ep["length"][i]), int(ep["outcome"][i]), round(self.wall_s, 1),
+                   int(shielded), round(sep, 2) if np.isfinite(sep) else "")
             self._ep_csv.writerow(row)
             if self.tb:
                 self.tb.add_scalar("episode/return", ret, self.episodes)
@@ -313,7 +341,6 @@ class Trainer:
             # (decision) the CV criterion reads the leader's return: the mission's own signal. The team
             # return grows with episode length through the followers' per-step rewards, so its CV
             # measures how far the goal was, not how stable the policy is.
-            fading = self.curriculum.shield == "fading"
             stage_done |= self.curriculum.record(bool(ep["success"][i]), float(ep["fkr"][i]), float(ep["return_leader"][i]),
                                                  judged=not (fading and self.shield_on[i]))
             if fading:

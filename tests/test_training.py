@@ -383,11 +383,15 @@ def test_fading_shield_flies_the_filter_only_where_the_episode_drew_it_and_fades
     trainer.curriculum.stage_episodes = 0
     trainer.shield_on[:] = [True, True, False, True]
     done = {"done": np.ones(4, bool), "success": np.ones(4, bool), "fkr": np.ones(4), "return_total": np.full(4, 50.0),
-            "return_leader": np.full(4, 50.0), "length": np.full(4, 300), "outcome": np.ones(4, int)}
+            "return_leader": np.full(4, 50.0), "length": np.full(4, 300), "outcome": np.ones(4, int),
+            "min_separation": np.array([12.0, 9.5, 3.25, np.inf])}
     trainer._ep_fh = io.StringIO()  # the episode log, opened by train() (not run here)
     trainer._ep_csv, trainer.tb = csv.writer(trainer._ep_fh), None
     trainer._episodes({"episode": done})
     assert trainer.curriculum.stage_episodes == 4 and trainer.curriculum.window_stats()["n"] == 1
+    logged = list(csv.DictReader(io.StringIO(trainer._ep_fh.getvalue()), fieldnames=train.EPISODE_FIELDS))
+    assert [r["shielded"] for r in logged] == ["1", "1", "0", "1"]  # each episode's own draw, before the next one
+    assert [r["min_separation"] for r in logged] == ["12.0", "9.5", "3.25", ""]
     trainer.shield_on[:] = [False, True, True, False]
     again = Trainer(cfg, tmp_path / "run2")
     again.restore(trainer.state())
@@ -571,3 +575,32 @@ def test_in_run_selection_scores_on_validation_seeds_keeps_the_best_and_leaves_t
         refuse_idle_keys(build_train_config({"run": {"select_episodes": 10}}), {"run": {"select_episodes": 10}}, "t.toml")
     # the saved config of a run holds every key; a resume reads it without refusing the defaults it holds
     assert build_train_config({k: v for k, v in plain["config"].items() if k != "source"}).run.select_every_updates == 0
+
+
+def test_episode_log_says_whether_the_shield_flew_and_how_close_two_vehicles_came(tmp_path):
+    out = tmp_path / "r"
+    assert train.main(["--smoke", "--out", str(out), "--max-updates", "5"]) == 0
+    with open(out / "episodes.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert rows and all(r["shielded"] == "0" for r in rows)  # the smoke recipe flies no shield
+    assert all(0.0 < float(r["min_separation"]) < 2000.0 for r in rows)
+    # an older run's log (before the two columns) gains them, empty for its rows, when it is resumed
+    with open(out / "episodes.csv", newline="") as fh:
+        old = [r[:-2] for r in csv.reader(fh)]
+    with open(out / "episodes.csv", "w", newline="") as fh:
+        csv.writer(fh).writerows(old)
+    assert train.main(["--smoke", "--out", str(out), "--resume", "--max-updates", "200"]) == 0
+    with open(out / "episodes.csv", newline="") as fh:
+        header, *body = list(csv.reader(fh))
+    assert tuple(header) == train.EPISODE_FIELDS and all(len(r) == len(header) for r in body)
+    assert [r[-2:] for r in body[:len(old) - 1]] == [["", ""]] * (len(old) - 1)
+    assert len(body) > len(old) - 1 and all(r[-2] == "0" and float(r[-1]) > 0 for r in body[len(old) - 1:])
+
+
+def test_a_log_of_other_columns_is_refused_on_resume(tmp_path):
+    out = tmp_path / "r"
+    assert train.main(["--smoke", "--out", str(out), "--max-updates", "5"]) == 0
+    text = (out / "episodes.csv").read_text().splitlines()
+    (out / "episodes.csv").write_text("\n".join(["episode,colour"] + text[1:]) + "\n")
+    with pytest.raises(SystemExit, match="not those this trainer writes"):
+        train.main(["--smoke", "--out", str(out), "--resume", "--max-updates", "10"])
