@@ -31,7 +31,21 @@ def load_episodes(run: Path) -> dict[str, np.ndarray]:
         raise ValueError(f"{run / 'episodes.csv'} has no episodes yet")
     keys = ("episode", "stage", "updates", "success", "fkr", "return", "length", "wall_s")
     cols = {k: np.array([float(r[k]) for r in rows]) for k in keys}
+    # added later (policies.train.EPISODE_FIELDS): NaN where a row has none (an older run's rows)
+    for k in ("shielded", "min_separation"):
+        cols[k] = np.array([float(r[k]) if r.get(k) not in (None, "") else np.nan for r in rows])
     return cols
+
+
+def _moving_where(x: np.ndarray, keep: np.ndarray, w: int) -> np.ndarray:
+    """The trailing mean of x over the last w episodes that `keep` selects, at every episode (NaN before the first)."""
+    out = np.full(len(x), np.nan)
+    picked = np.flatnonzero(keep)
+    if len(picked):
+        means = _moving(x[picked], w)
+        at = np.searchsorted(picked, np.arange(len(x)), side="right") - 1  # the latest kept episode so far
+        out[at >= 0] = means[at[at >= 0]]
+    return out
 
 
 def plot_training_curve(run: str | Path, path: str | Path | None = None, window: int = 50, mark_episode: int | None = None) -> Path:
@@ -45,15 +59,41 @@ def plot_training_curve(run: str | Path, path: str | Path | None = None, window:
     ep = load_episodes(run)
     path = Path(path) if path else run / "training_curve.png"
     x = ep["episode"]
-    fig, axes = plt.subplots(3, 1, figsize=(9, 8), dpi=110, sharex=True)
+    has_sep = bool(np.isfinite(ep["min_separation"]).any())
+    # episodes flown without the training shield inside a run that shields some (a "fading" stage): drawn apart
+    alone = ep["shielded"] == 0
+    split = bool(alone.any() and (ep["shielded"] == 1).any())
+    fig, axes = plt.subplots(4 if has_sep else 3, 1, figsize=(9, 10 if has_sep else 8), dpi=110, sharex=True)
     series = (("return", "episode return (raw, team)"), ("success", f"success rate ({window}-episode mean)"),
               ("fkr", f"FKR ({window}-episode mean)"))
     for ax, (key, label) in zip(axes, series):
         if key == "return":
             ax.plot(x, ep[key], lw=0.3, alpha=0.4, color="tab:blue")
-        ax.plot(x, _moving(ep[key], window), lw=1.5, color="tab:blue")
+        ax.plot(x, _moving(ep[key], window), lw=1.5, color="tab:blue", label="all episodes")
+        if split and key != "return":
+            ax.plot(x, _moving_where(ep[key], alone, window), lw=1.2, color="tab:orange",
+                    label=f"without the training shield (last {window} of them)")
+            ax.legend(fontsize=7, loc="lower right")
         ax.set_ylabel(label, fontsize=8)
         ax.grid(alpha=0.3)
+    if has_sep:
+        ax = axes[3]
+        shielded = ep["shielded"] == 1
+        ax.scatter(x[shielded], ep["min_separation"][shielded], s=2, color="tab:gray", label="shielded")
+        ax.scatter(x[~shielded], ep["min_separation"][~shielded], s=2, color="tab:orange", label="without the shield")
+        from sim.worlds import WorldConfig
+        from swarm_bridge.safety import SafetyParams
+
+        d_safe, r_col = SafetyParams().d_safe, WorldConfig().vehicle_collision_radius
+        ax.axhline(d_safe, color="tab:green", lw=0.8, ls="--")
+        ax.axhline(r_col, color="tab:red", lw=0.8, ls=":")
+        ax.set_ylim(0.0, 40.0)  # where the radii are; a pair farther apart than that is no concern
+        ax.set_ylabel(f"closest approach of two vehicles, m\n(green: the {d_safe:g} m filter, red: {r_col:g} m collision)",
+                      fontsize=8)
+        ax.legend(fontsize=7, loc="upper right")
+        ax.grid(alpha=0.3)
+        for change in np.flatnonzero(np.diff(ep["stage"]) != 0):
+            ax.axvline(x[change + 1], color="tab:red", lw=0.8, ls="--")
         for change in np.flatnonzero(np.diff(ep["stage"]) != 0):
             ax.axvline(x[change + 1], color="tab:red", lw=0.8, ls="--")
     if mark_episode is not None:
@@ -72,6 +112,10 @@ def plot_training_curve(run: str | Path, path: str | Path | None = None, window:
     summary = {"episodes": int(x[-1]), "updates": int(ep["updates"][-1]), "wall_minutes": float(ep["wall_s"][-1] / 60),
                "stage_changes_at_episode": [int(x[c + 1]) for c in np.flatnonzero(np.diff(ep["stage"]) != 0)],
                "final_window_sr": float(ep["success"][-window:].mean()), "final_window_fkr": float(ep["fkr"][-window:].mean())}
+    if split:
+        last = np.flatnonzero(alone)[-window:]
+        summary["final_window_unshielded"] = {"episodes": int(len(last)), "sr": float(ep["success"][last].mean()),
+                                              "fkr": float(ep["fkr"][last].mean())}
     path.with_suffix(".json").write_text(json.dumps(summary, indent=2))
     return path
 

@@ -604,3 +604,23 @@ def test_a_log_of_other_columns_is_refused_on_resume(tmp_path):
     (out / "episodes.csv").write_text("\n".join(["episode,colour"] + text[1:]) + "\n")
     with pytest.raises(SystemExit, match="not those this trainer writes"):
         train.main(["--smoke", "--out", str(out), "--resume", "--max-updates", "10"])
+
+
+def test_training_curve_reads_the_unshielded_episodes_apart(tmp_path):
+    from policies.curves import plot_training_curve
+
+    run = tmp_path / "run"
+    run.mkdir()
+    with open(run / "episodes.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(train.EPISODE_FIELDS)
+        for e in range(1, 41):  # odd episodes shielded and successful; even ones alone, one in four successful
+            alone = e % 2 == 0
+            success = 0 if alone and e % 8 else 1
+            w.writerow([e, 5, "world5", 10 * e, 100 * e, success, 0.5, 1.0, 300, 1 if success else 7, e, int(not alone),
+                        2.5 if alone else 9.0])
+    png = plot_training_curve(run, window=50)
+    assert png.exists() and png.stat().st_size > 10_000
+    summary = json.loads(png.with_suffix(".json").read_text())
+    assert summary["final_window_unshielded"] == {"episodes": 20, "sr": 0.25, "fkr": 0.5}
+    assert summary["final_window_sr"] == pytest.approx(25 / 40)  # 20 shielded and 5 of the 20 alone
