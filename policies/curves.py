@@ -1,6 +1,7 @@
 """Training curves from a run folder's episodes.csv: return, success and formation keeping per
-episode (moving averages), with the curriculum's stage changes marked. PNG for people, and the
-same series as JSON."""
+episode (moving averages), with the curriculum's stage changes marked; where the log has them, the
+episodes flown without the training shield apart and every episode's closest approach of two
+vehicles. PNG for people, and the summary as JSON."""
 
 from __future__ import annotations
 
