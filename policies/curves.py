@@ -93,8 +93,7 @@ def plot_training_curve(run: str | Path, path: str | Path | None = None, window:
                       fontsize=8)
         ax.legend(fontsize=7, loc="upper right")
         ax.grid(alpha=0.3)
-        for change in np.flatnonzero(np.diff(ep["stage"]) != 0):
-            ax.axvline(x[change + 1], color="tab:red", lw=0.8, ls="--")
+    for ax in axes:
         for change in np.flatnonzero(np.diff(ep["stage"]) != 0):
             ax.axvline(x[change + 1], color="tab:red", lw=0.8, ls="--")
     if mark_episode is not None:

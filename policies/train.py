@@ -50,7 +50,6 @@ def git_commit() -> str:
         return "unknown"
 
 
-
 def _widen_csv(path: Path, fields: tuple[str, ...]) -> None:
     """An existing log whose header is a leading part of `fields` (a run begun before columns were added) gets the
     missing columns, empty in its rows, so that the rows appended now line up with its header. Written atomically."""
@@ -67,6 +66,7 @@ def _widen_csv(path: Path, fields: tuple[str, ...]) -> None:
     with open(tmp, "w", newline="") as fh:
         csv.writer(fh).writerows([list(fields)] + [r + pad for r in rows[1:]])
     tmp.replace(path)
+
 
 class Trainer:
     """Owns the learner, the replay, the curriculum and the environments of one run folder."""
