@@ -199,8 +199,10 @@ async def test_malformed_bus_payloads_are_counted_and_ignored(swarm_factory):
     x_now = s.emu.vehicle_state(0)["x"]
     # the leader was where its sample says when it sent it: against where it is now, allow the sample's age (GPS
     # time, the emulator's clock now against the sample's stamp) at 30 m/s, the speed ceiling
-    age_s = ((s.emu.utc_epoch_us // 1000 + int(s.emu.emu_time * 1000) - lead_sample.t_ms) & 0xFFFFFFFF) / 1000.0
-    assert lead_sample.flags & FLAG_UTC_CLOCK and age_s < 10.0, age_s
+    age_ms = (s.emu.utc_epoch_us // 1000 + int(s.emu.emu_time * 1000) - lead_sample.t_ms) & 0xFFFFFFFF
+    age_ms = age_ms - 2**32 if age_ms >= 2**31 else age_ms  # signed: the two roundings of the epoch may differ by 1 ms
+    assert lead_sample.flags & FLAG_UTC_CLOCK and -5 <= age_ms < 10_000, age_ms
+    age_s = max(age_ms, 0) / 1000.0
     assert np.isfinite(lead_sample.z).all() and lead_sample.z[0] == pytest.approx(x_now, abs=5 + 30.0 * age_s)
 
 
