@@ -30,7 +30,8 @@ FOLLOWER_SPEED_MATCH = 100.0
 # close). The follower's full-contact cost equals its +100 formation band, so hugging a
 # teammate never pays; the leader's equals its obstacle-warning penalty of 2, scaled up to 5
 # because its reward scale keeps small terms small. A vehicle collision costs -500 like an
-# obstacle collision, to every vehicle involved.
+# obstacle collision, to every vehicle involved. R is 20 m: at 10 m the learned formation held its
+# closest pair at 7-8 m and collided by drift (docs/safety.md, section 1).
 FOLLOWER_SEPARATION_COEF = -100.0
 LEADER_SEPARATION_COEF = -5.0
 

@@ -78,7 +78,7 @@ class WorldConfig:
     # closer than separation_radius pay the crowding term of sim.rewards. 0 turns each off (the
     # paper's world).
     vehicle_collision_radius: float = 3.0
-    separation_radius: float = 10.0
+    separation_radius: float = 20.0
     source: str = field(default="<defaults>", compare=False)
 
     @property

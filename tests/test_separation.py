@@ -73,9 +73,11 @@ def test_crowding_term_is_linear_inside_the_separation_radius_for_both_roles():
     base = _env(separation_radius=0.0)
     base.followers[0, 0] = [345.0, 300.0, 10.0, 0.0]
     r0 = _still(base)
-    # 5 m of a 10 m radius: (1 - 5/10) = 0.5 of the coefficient, to the leader and to follower 0 only
-    assert r.reward_leader[0] - r0.reward_leader[0] == pytest.approx(0.5 * LEADER_SEPARATION_COEF)
-    assert r.reward_followers[0, 0] - r0.reward_followers[0, 0] == pytest.approx(0.5 * FOLLOWER_SEPARATION_COEF)
+    # 5 m of the 20 m radius: (1 - 5/20) = 0.75 of the coefficient, to the leader and to follower 0 only
+    # (follower 1 is 42 m from the leader and 39 m from follower 0, outside the radius)
+    assert env.world.separation_radius == 20.0
+    assert r.reward_leader[0] - r0.reward_leader[0] == pytest.approx(0.75 * LEADER_SEPARATION_COEF)
+    assert r.reward_followers[0, 0] - r0.reward_followers[0, 0] == pytest.approx(0.75 * FOLLOWER_SEPARATION_COEF)
     assert r.reward_followers[0, 1] == pytest.approx(r0.reward_followers[0, 1])
 
 
@@ -127,7 +129,7 @@ def test_the_paper_world_overrides_undo_every_safe_world_key():
 def test_default_worlds_are_the_safe_world():
     for name in ("world1", "world2", "world3", "world4", "world5", "world5_meanmatch"):
         w = load_world(name)
-        assert (w.vehicle_collision_radius, w.separation_radius) == (3.0, 10.0), name
+        assert (w.vehicle_collision_radius, w.separation_radius) == (3.0, 20.0), name
 
 
 @pytest.mark.parametrize("key, value, expected", [

@@ -1,0 +1,55 @@
+"""scripts/collision_anatomy.py: its account of a policy's collisions agrees with the world's outcomes, and bad
+input is refused in one line."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from policies.evaluate import evaluate, load_policy
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "policies" / "pretrained" / "acmasac"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("collision_anatomy", ROOT / "scripts" / "collision_anatomy.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_anatomy_counts_the_collisions_swarm_eval_counts():
+    # The shipped policy was trained in the paper's world and stacks its followers: in the safe world most of its
+    # episodes end in a vehicle collision, which is what the script must take apart.
+    policy = load_policy(SHIPPED)
+    out = _script().anatomy(policy, "world5", 8, 1)
+    summary, _ = evaluate(policy, "world5", 8, 1, progress=False)
+    assert sum(out["outcomes"].values()) == 8
+    assert out["outcomes"].get("vehicle_collision", 0) == summary["collisions_by_cause"]["vehicle_collision"]
+    assert out["outcomes"].get("success", 0) == round(summary["sr"] * 8)
+    assert out["vehicle_collisions"] >= 1
+    assert out["vehicle_collisions"] == out["with_leader"] + out["between_followers"] == len(out["collisions"])
+    for c in out["collisions"]:
+        assert c["distance_m"] < 3.0  # the world's vehicle_collision_radius: the pair named is one that collided
+        assert 0 <= c["pair"][0] < c["pair"][1] <= 5
+    assert out["collision_steps"] == sorted(c["step"] for c in out["collisions"])
+
+
+def test_anatomy_prints_one_json_line_and_refuses_bad_input():
+    run = subprocess.run([sys.executable, str(ROOT / "scripts" / "collision_anatomy.py"), str(SHIPPED), "--episodes", "2"],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    doc = json.loads(run.stdout.strip().splitlines()[-1])
+    assert doc["episodes"] == 2 and doc["safety"] is False
+    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "collision_anatomy.py"), str(SHIPPED), "--episodes", "0"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2
+    assert bad.stderr.strip().splitlines() == ["collision_anatomy: --episodes must be at least 1, got 0"]
+    missing = subprocess.run([sys.executable, str(ROOT / "scripts" / "collision_anatomy.py"), str(ROOT / "no_such_policy")],
+                             capture_output=True, text=True, timeout=120)
+    assert missing.returncode == 2 and len(missing.stderr.strip().splitlines()) == 1
+    assert "Traceback" not in missing.stderr
