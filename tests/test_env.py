@@ -9,6 +9,7 @@ from sim.env import BatchedSwarmEnv
 from sim.events import (
     FOLLOWER_COLLISION, FOLLOWER_GEOFENCE, LEADER_COLLISION, LEADER_GEOFENCE, RUNNING, SUCCESS, TRUNCATED,
 )
+from sim.rewards import FOLLOWER_SEPARATION_COEF
 from sim.scenario import move_obstacles, spawn
 from sim.worlds import load_world
 
@@ -105,6 +106,12 @@ def _scripted_env(world="world2", **overrides):
     return env
 
 
+def _crowding(env):
+    """A follower's crowding term for one teammate at distance d under the env's world (sim.rewards)."""
+    R = env.world.separation_radius
+    return lambda d: FOLLOWER_SEPARATION_COEF * max(0.0, 1.0 - d / R)
+
+
 def _step_still(env, n=1):
     return [env.step(np.zeros((1, 1 + env.max_followers, 2))) for _ in range(n)][-1]
 
@@ -136,8 +143,11 @@ def test_follower_collision_penalises_that_follower():
     env.obstacles[0, 0] = [341.0, 270.5]  # 19.5 m south of follower 1 after the step, 30+ m from the others
     r = _step_still(env)
     assert r.info["outcome"][0] == FOLLOWER_COLLISION and r.terminated[0]
-    # follower 1 is still 14 m from the leader at its speed: +100 +100, then the -500 penalty
-    assert r.reward_followers[0, 1] == pytest.approx(100 + 100 - 500) and r.reward_followers[0, 0] == pytest.approx(200)
+    # follower 1 is still 14 m from the leader at its speed: +100 +100, then the -500 penalty; both followers also pay
+    # the crowding term (follower 0 is 10 m from the leader and from follower 1, follower 1 14.1 m from the leader)
+    crowd = _crowding(env)
+    assert r.reward_followers[0, 1] == pytest.approx(100 + 100 - 500 + crowd(math.hypot(10, 10)) + crowd(10))
+    assert r.reward_followers[0, 0] == pytest.approx(200 + 2 * crowd(10))
 
 
 def test_leader_geofence_is_a_failure():
@@ -158,7 +168,10 @@ def test_follower_geofence_is_a_failure_and_penalises_that_follower():
     env.followers[0, 1] = [340.0, 599.5, 10.0, math.pi / 2]  # leaves northward
     r = _step_still(env)
     assert r.info["outcome"][0] == FOLLOWER_GEOFENCE and r.terminated[0]
-    assert r.reward_followers[0, 1] == pytest.approx(100 + 100 - 500) and r.reward_followers[0, 0] == pytest.approx(200)
+    # follower 1 ends 23 m from the leader and 20.5 m from follower 0, outside the crowding radius; follower 0 is 10 m
+    # from the leader
+    assert r.reward_followers[0, 1] == pytest.approx(100 + 100 - 500)
+    assert r.reward_followers[0, 0] == pytest.approx(200 + _crowding(env)(10))
 
 
 def test_truncation_at_step_limit_is_not_termination():
