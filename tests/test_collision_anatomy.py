@@ -3,30 +3,21 @@ input is refused in one line."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 from policies.evaluate import evaluate, load_policy
+from script_util import ROOT, load_script
 
-ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "policies" / "pretrained" / "acmasac"
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("collision_anatomy", ROOT / "scripts" / "collision_anatomy.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_anatomy_counts_the_collisions_swarm_eval_counts():
     # The shipped policy was trained in the paper's world and stacks its followers: in the safe world most of its
     # episodes end in a vehicle collision, which is what the script must take apart.
     policy = load_policy(SHIPPED)
-    out = _script().anatomy(policy, "world5", 8, 1)
+    out = load_script("scripts/collision_anatomy.py").anatomy(policy, "world5", 8, 1)
     summary, _ = evaluate(policy, "world5", 8, 1, progress=False)
     assert sum(out["outcomes"].values()) == 8
     assert out["outcomes"].get("vehicle_collision", 0) == summary["collisions_by_cause"]["vehicle_collision"]

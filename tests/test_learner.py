@@ -2,9 +2,7 @@
 replay and one update step. Small batches, one thread: these run next to training jobs."""
 
 import copy
-import importlib.util
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,10 +11,10 @@ import torch
 from policies.acmasac import UPDATE_METRICS, ACMASAC, SACConfig
 from policies.networks import FollowerActor, LeaderActor, TwinCritic, squashed_sample
 from policies.replay import FIELDS, StageReplay, rho_old
+from script_util import load_script
 from sim.contract import obs_dim
 
 torch.set_num_threads(1)
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def observations(b, f, d, seed=0, valid=0.7):
@@ -165,9 +163,7 @@ def test_twin_critics_are_independent():
 
 def test_matches_a_plain_multihead_attention_implementation():
     """Our attention blocks against nn.MultiheadAttention with the same weights (the benchmark's baseline)."""
-    spec = importlib.util.spec_from_file_location("learner_throughput", ROOT / "benchmarks" / "learner_throughput.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_script("benchmarks/learner_throughput.py")
     torch.manual_seed(0)
     ours, plain = ACMASAC(SACConfig(profile="paper")), bench.PlainEagerSAC(SACConfig(profile="paper"))
     zl, zf, fm, al, af = observations(32, 5, 7, seed=9)
@@ -452,9 +448,7 @@ def test_fused_passes_equal_the_modules(method, profile, f):
 def test_update_equals_the_lean_baseline():
     """One ACMASAC.update against the benchmark's lean eager baseline (plain modules, per-pair keys and
     values, two separate twins): same losses and gradients, in float64 (the algebra) and float32."""
-    spec = importlib.util.spec_from_file_location("learner_throughput", ROOT / "benchmarks" / "learner_throughput.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_script("benchmarks/learner_throughput.py")
     torch.manual_seed(0)
     rep = bench.filled_replay(64)
     b = rep.sample(4, 32, 4, generator=torch.Generator().manual_seed(2))

@@ -4,7 +4,6 @@ graphs by the script itself), a checkpoint that freezes the actors while the fre
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -13,16 +12,14 @@ import torch
 
 from policies.checkpoint import load
 from policies.export import learner_from_checkpoint
+from script_util import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 POLICY = ROOT / "tests" / "data" / "policy_smoke"
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("warm_start", ROOT / "scripts" / "warm_start.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/warm_start.py")
 
 
 def test_warm_start_copies_the_actors_and_resumes(tmp_path):
