@@ -1,4 +1,4 @@
-"""How a policy's vehicles come to collide: which pairs, when, at what speeds, and how close its formation flies.
+"""How a policy's vehicles come to collide: which pairs, when, at what speeds, and how close and how soon its formation flies.
 
     .venv/bin/python scripts/collision_anatomy.py POLICY [--world world5] [--episodes 40] [--seed 1] [--safety on|off]
 
@@ -6,8 +6,10 @@ POLICY is what swarm-eval loads (an exported folder, a swarm-train checkpoint or
 are swarm-eval's (same seeds, deterministic actions, the same filter flags). Printed: the outcomes; of the episodes
 that ended in a vehicle collision, how many involved the leader, the steps they ended at and the speeds of the two
 vehicles of the colliding pair (the pair closest along the last step); and, at a few steps, the median over the
-episodes still flying of their closest pair, which is where the formation settles. The last line is one JSON object
-with every figure. Use a validation seed (1 or 2) when the answer steers a design or a training choice."""
+episodes still flying of their closest pair, which is where the formation settles, and the share of them with every
+follower in formation; the step at which each episode first had every follower in formation (the gathering after the
+spawn, which no policy can make shorter than the turn and the speed difference allow, and which FKR counts against
+the policy) and the FKR the same episodes give. The last line is one JSON object with every figure. Use a validation seed (1 or 2) when the answer steers a design or a training choice."""
 
 from __future__ import annotations
 
@@ -46,6 +48,10 @@ def anatomy(policy, world: str, episodes: int, seed: int, safety=None) -> dict:
     pair_ok = alive[:, i] & alive[:, j]
     done = np.zeros(episodes, bool)
     closest_by_step: dict[int, list[float]] = {s: [] for s in PROBE_STEPS}
+    formed_by_step: dict[int, float | None] = {s: None for s in PROBE_STEPS}
+    formation_steps = np.zeros(episodes)
+    length = np.zeros(episodes)
+    gathered_at = np.full(episodes, -1)
     outcomes: Counter = Counter()
     crashes = []
     for step in range(env.world.episode_steps):
@@ -57,8 +63,13 @@ def anatomy(policy, world: str, episodes: int, seed: int, safety=None) -> dict:
         after = _positions(env)
         d = closest_approach(before[:, i, :2], after[:, i, :2], before[:, j, :2], after[:, j, :2])
         d = np.where(pair_ok, d, np.inf)
+        formed = res.info["in_formation"] & ~done
+        formation_steps += formed
+        length += ~done
+        gathered_at[formed & (gathered_at < 0)] = step + 1
         if step + 1 in closest_by_step:
             closest_by_step[step + 1] = [float(x) for x in d.min(axis=1)[~done]]
+            formed_by_step[step + 1] = round(float(formed[~done].mean()), 3) if (~done).any() else None
         finished = res.info["done"] & ~done
         for e in np.flatnonzero(finished):
             outcome = int(res.info["outcome"][e])
@@ -72,12 +83,17 @@ def anatomy(policy, world: str, episodes: int, seed: int, safety=None) -> dict:
         if done.all():
             break
     median_closest = {str(s): (round(float(np.median(v)), 2) if v else None) for s, v in closest_by_step.items()}
+    gathered = gathered_at[gathered_at > 0]
     return {"world": world, "episodes": episodes, "seed": seed, "safety": safety is not None,
             "outcomes": dict(outcomes), "vehicle_collisions": len(crashes),
             "with_leader": sum(c["pair"][0] == 0 for c in crashes),
             "between_followers": sum(c["pair"][0] != 0 for c in crashes),
             "collision_steps": sorted(c["step"] for c in crashes),
-            "median_closest_pair_m_at_step": median_closest, "collisions": crashes}
+            "median_closest_pair_m_at_step": median_closest,
+            "in_formation_share_at_step": {str(s): v for s, v in formed_by_step.items()},
+            "gathered_episodes": int(gathered.size),
+            "gathered_at_step_median": float(np.median(gathered)) if gathered.size else None,
+            "fkr": round(float(np.mean(formation_steps / np.maximum(length, 1))), 4), "collisions": crashes}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,6 +120,10 @@ def main(argv: list[str] | None = None) -> int:
               f"{c['speeds_mps'][0]} and {c['speeds_mps'][1]} m/s")
     print("median closest pair of the episodes still flying, m: "
           + ", ".join(f"step {s}: {v}" for s, v in out["median_closest_pair_m_at_step"].items()))
+    print("share of them with every follower in formation: "
+          + ", ".join(f"step {s}: {v}" for s, v in out["in_formation_share_at_step"].items()))
+    print(f"every follower in formation first at step {out['gathered_at_step_median']} (median of the "
+          f"{out['gathered_episodes']} episodes that got there); FKR {out['fkr']}")
     print(json.dumps(out))
     return 0
 

@@ -28,6 +28,11 @@ def test_anatomy_counts_the_collisions_swarm_eval_counts():
         assert c["distance_m"] < 3.0  # the world's vehicle_collision_radius: the pair named is one that collided
         assert 0 <= c["pair"][0] < c["pair"][1] <= 5
     assert out["collision_steps"] == sorted(c["step"] for c in out["collisions"])
+    # the formation account is swarm-eval's: the same FKR, and a gathering step only where formation was reached
+    assert abs(out["fkr"] - summary["fkr"]) < 1e-3
+    assert 0 <= out["gathered_episodes"] <= 8
+    assert (out["gathered_at_step_median"] is None) == (out["gathered_episodes"] == 0)
+    assert all(v is None or 0.0 <= v <= 1.0 for v in out["in_formation_share_at_step"].values())
 
 
 def test_anatomy_prints_one_json_line_and_refuses_bad_input():
