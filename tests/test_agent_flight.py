@@ -96,8 +96,9 @@ async def swarm_factory():
 
 @pytest.mark.parametrize("vehicles,flavour,setpoint", [(2, "px4", "velocity"), (3, "ardupilot", "acceleration")])
 async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_factory, vehicles, flavour, setpoint):
-    s = swarm_factory(vehicles, flavour, setpoint, leader_lost_s=3.0, stale_s=1.0)  # flight, not staleness: a stall of
-    # this busy machine (several agents, the emulator and Zenoh in one process) must not make a follower hold
+    s = swarm_factory(vehicles, flavour, setpoint, leader_lost_s=10.0, stale_s=1.0)  # flight, not staleness: a stall
+    # of this busy machine (several agents, the emulator and Zenoh in one process) must not make a follower hold; at
+    # SPEED 5, 3 s of vehicle time (0.6 s of wall time) was once reached in CI, so 10 s (2 s of wall time)
     await s.fly(3.0)
     emu = s.emu
     # the leader's ticks against the episode clock, read together now: the episode may end (world5's rules) while the

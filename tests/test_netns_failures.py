@@ -15,11 +15,11 @@ from netns_util import needs_netns, running, sitl_cmd, summary, wait_clean, wait
 LINK = "[net.link]\nloss = 0.05\ndelay_ms = 20.0\n"
 
 
-def fly(tmp_path, fault: str, steps: int) -> tuple[dict, dict]:
+def fly(tmp_path, fault: str, steps: int, extra: tuple[str, ...] = ()) -> tuple[dict, dict]:
     """One episode with the fault; returns (the episode's record, the summary), after checking nothing is left."""
     out = tmp_path / "run"
     seen: set[int] = set()
-    with running(sitl_cmd(out, LINK + fault, steps)) as proc:
+    with running(sitl_cmd(out, LINK + fault, steps, extra=extra)) as proc:
         wait_for(lambda: (out / "netns.json").exists(), 60, "the topology", proc)
         text = wait_end(proc, seen)
     assert proc.returncode == 0, text[-3000:]
@@ -77,7 +77,11 @@ def test_a_router_restart_holds_the_followers_and_the_leader_flies_on(tmp_path):
 
 @needs_netns
 def test_the_ground_station_gone_for_5_s_changes_nothing_in_the_air(tmp_path):
-    rec, _ = fly(tmp_path, '[[net.fault]]\nkind = "gs_down"\nat_step = 40\nfor_s = 5.0\n', steps=420)
+    # leader_lost_s 3 s of vehicle time (0.6 s of wall time at speed 5; the default 1 s is 0.2 s, which a stall of
+    # this machine's ten processes on two cores has reached, and the test is not about stalls): a bus that ran
+    # through the ground station's host would still lose the leader for the outage's 5 s and hold every follower
+    rec, _ = fly(tmp_path, '[[net.fault]]\nkind = "gs_down"\nat_step = 40\nfor_s = 5.0\n', steps=420,
+                 extra=("--leader-lost-s", "3.0"))
     fault = rec["net"]["faults"][0]
     assert fault["down_wall_s"] >= 5.0
     # the mission is state the agents keep: without the ground station every agent flew on, no failsafe fired
@@ -85,6 +89,8 @@ def test_the_ground_station_gone_for_5_s_changes_nothing_in_the_air(tmp_path):
         assert state(rec, sysid) == ("holding", "mission ended"), rec["agent_states"]
         assert rec["agent_states"][str(sysid)]["policy_ticks"] >= 0.9 * rec["length"]
     for sysid in (2, 3):
-        assert rec["agent_states"][str(sysid)]["masked"]["leader"] < 20  # the vehicles kept hearing each other
+        # the vehicles kept hearing each other: the outage spanned 50 ticks; a few masked ticks are stalls of the
+        # loaded machine (stale_s is 0.5 s of vehicle time, 0.1 s of wall time at speed 5)
+        assert rec["agent_states"][str(sysid)]["masked"]["leader"] < 40
     # back on the air, the ground station heard every agent again, and its "end" reached them all
     assert fault["heard_after_restore"] == {"1": True, "2": True, "3": True}, fault
