@@ -170,7 +170,7 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
 async def test_malformed_bus_payloads_are_counted_and_ignored(swarm_factory):
     # the payload decoder's reasons (signed refusals: test_security_bus.py); payloads, not staleness: a stall of this
     # busy process must not make the follower hold
-    s = swarm_factory(2, signed=False, leader_lost_s=3.0, stale_s=1.0)
+    s = swarm_factory(2, signed=False, leader_lost_s=10.0, stale_s=1.0)
     await s.fly(1.0)
     leader, follower = s.agents
     before = follower.policy_ticks
