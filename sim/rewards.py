@@ -27,8 +27,10 @@ FOLLOWER_SPEED_MATCH = 100.0
 # (decision, beyond the paper) crowding: each vehicle pays, per step and per teammate closer than
 # the world's separation_radius R, coef * (1 - d / R). Linear, so the push starts at R and is
 # already a fifth of its full size at 0.8 R (a quadratic barely acts before the vehicles are
-# close). The follower's full-contact cost equals its +100 formation band, so hugging a
-# teammate never pays; the leader's equals its obstacle-warning penalty of 2, scaled up to 5
+# close). The follower's full-contact cost equals its +100 formation band: one teammate in contact
+# costs the band, two cost the speed-match bonus as well (in the band at matched speed a follower
+# earns +200 a step, so one close teammate still leaves it +100: the term shapes where it sits, the
+# -500 and the episode's end forbid contact); the leader's equals its obstacle-warning penalty of 2, scaled up to 5
 # because its reward scale keeps small terms small. A vehicle collision costs -500 like an
 # obstacle collision, to every vehicle involved. R is 20 m: at 10 m the learned formation held its
 # closest pair at 7-8 m and collided by drift (docs/safety.md, section 1).
