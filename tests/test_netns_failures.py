@@ -42,7 +42,10 @@ def state(rec: dict, sysid: int) -> tuple[str, str]:
 
 @needs_netns
 def test_a_follower_host_cut_off_holds_itself_and_the_others_fly_on(tmp_path):
-    rec, _ = fly(tmp_path, '[[net.fault]]\nkind = "cut"\nhost = "v3"\nat_step = 40\nfor_s = 3.0\n', steps=300)
+    # leader_lost_s 3 s of vehicle time, as in the ground-station test: the cut (3 s of wall time, 15 s of vehicle
+    # time) still holds the follower it cuts off, and a stall of the loaded machine does not hold the other one
+    rec, _ = fly(tmp_path, '[[net.fault]]\nkind = "cut"\nhost = "v3"\nat_step = 40\nfor_s = 3.0\n', steps=300,
+                 extra=("--leader-lost-s", "3.0"))
     fault = rec["net"]["faults"][0]
     assert fault["began_step"] >= 40 and fault["restored_step"] > fault["began_step"] + 50, fault
     # the cut follower lost its leader (bus.md: older than leader_lost_s) and held; holding is final
@@ -89,8 +92,8 @@ def test_the_ground_station_gone_for_5_s_changes_nothing_in_the_air(tmp_path):
         assert state(rec, sysid) == ("holding", "mission ended"), rec["agent_states"]
         assert rec["agent_states"][str(sysid)]["policy_ticks"] >= 0.9 * rec["length"]
     for sysid in (2, 3):
-        # the vehicles kept hearing each other: the outage spanned 50 ticks; a few masked ticks are stalls of the
-        # loaded machine (stale_s is 0.5 s of vehicle time, 0.1 s of wall time at speed 5)
+        # the vehicles kept hearing each other: the outage spanned 250 ticks (5 s of wall time at speed 5); a few
+        # masked ticks are stalls of the loaded machine (stale_s is 0.5 s of vehicle time, 0.1 s of wall time)
         assert rec["agent_states"][str(sysid)]["masked"]["leader"] < 40
     # back on the air, the ground station heard every agent again, and its "end" reached them all
     assert fault["heard_after_restore"] == {"1": True, "2": True, "3": True}, fault
