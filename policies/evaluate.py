@@ -35,7 +35,14 @@ eval_seeds = eval_slot_seeds
 
 
 class TorchSwarmPolicy:
-    """A training checkpoint answering the same calls as OnnxSwarmPolicy (for comparisons)."""
+    """A training checkpoint answering the same calls as OnnxSwarmPolicy (for comparisons).
+
+    Every call runs on one thread, as the ONNX sessions do, and leaves the caller's thread count as it was: at
+    these sizes a second thread gained nothing on an idle 2-core machine (40 world5 episodes: 10.8 and 13.4 s on
+    two threads, 11.2 and 13.4 s on one) and cost six times over when the other core was busy (20 episodes: 79 s
+    against 12.5 s). Without lost updates to model, all followers are computed in one batched pass of the
+    actor (`FollowerActor.forward`, keys projected once per vehicle), which is the per-vehicle view of the
+    exported graph computed together (tests/test_export.py) and 1.5 times faster."""
 
     def __init__(self, checkpoint: str | Path) -> None:
         import torch
@@ -48,6 +55,27 @@ class TorchSwarmPolicy:
         self._lead = LeaderPolicyGraph(learner.leader).eval()
         self._fol = FollowerPolicyGraph(learner.follower).eval()
 
+    def act_batch(self, z_leader, z_followers, follower_mask, leader_view_mask=None, follower_view_mask=None,
+                  follower_leader_valid=None):
+        """OnnxSwarmPolicy.act_batch, on one thread; batched over the followers when every view is whole."""
+        t = self._torch
+        threads = t.get_num_threads()
+        t.set_num_threads(1)
+        try:
+            views = (leader_view_mask, follower_view_mask, follower_leader_valid)
+            if any(v is not None for v in views) or np.asarray(z_followers).shape[1] == 0:
+                return OnnxSwarmPolicy.act_batch(self, z_leader, z_followers, follower_mask, *views)
+            with t.no_grad():
+                zl = t.as_tensor(np.asarray(z_leader), dtype=t.float32)
+                zf = t.as_tensor(np.asarray(z_followers), dtype=t.float32)
+                fm = t.as_tensor(np.asarray(follower_mask), dtype=t.bool)
+                lead = self._lead(zl, zf, fm)
+                mu, _ = self._fol.actor(zl, zf, fm)
+                fol = t.tanh(mu) * self._fol.scale * fm.unsqueeze(-1)
+                return t.cat([lead.unsqueeze(1), fol], dim=1).numpy()
+        finally:
+            t.set_num_threads(threads)
+
     def leader_action(self, zl, zf, fm):
         t = self._torch
         with t.no_grad():
@@ -58,8 +86,6 @@ class TorchSwarmPolicy:
         with t.no_grad():
             return self._fol(*(t.as_tensor(x, dtype=t.float32) for x in (zs, zl, zo)), t.as_tensor(om, dtype=t.bool),
                              t.as_tensor(lv, dtype=t.bool)).numpy()
-
-    act_batch = OnnxSwarmPolicy.act_batch
 
 
 CLASSIC_NAMES = ("rrtstar", "apf")  # controllers, not files: policies.classic

@@ -116,3 +116,26 @@ def test_evaluation_runs_onnx_and_checkpoint_alike(checkpoint, exported, tmp_pat
     for k in ("sr", "sr_ci", "fkr", "fkr_ci", "fkr_per_follower", "smt", "mean_success_length", "episodes", "world"):
         assert k in doc
     assert doc["p_drop"] == 0.3 and (tmp_path / "t.png").exists() and (tmp_path / "t_metrics.png").exists()
+
+
+@pytest.mark.parametrize("world", ["world5", "world3"])  # world3: 3 of 5 follower slots valid, 2 masked
+def test_a_checkpoint_flies_what_its_exported_graphs_fly_on_one_thread(checkpoint, exported, world):
+    # load_policy of a checkpoint computes all followers in one batched pass of the actor; the exported graphs take
+    # one vehicle's view at a time: the same actions, with and without lost teammate updates
+    from sim.env import BatchedSwarmEnv
+    from sim.seeds import eval_slot_seeds
+
+    torch_policy, onnx_policy = load_policy(checkpoint), OnnxSwarmPolicy(exported)
+    env = BatchedSwarmEnv(world, 16, autoreset=False, observation_profile=torch_policy.profile)
+    zl, zf, fm = env.reset(seeds=eval_slot_seeds(1, 16))
+    torch.set_num_threads(2)
+    batched = torch_policy.act_batch(zl, zf, fm)
+    assert torch.get_num_threads() == 2  # the caller's thread count is left as it was
+    torch.set_num_threads(1)
+    assert batched.shape == (16, 6, 2) and np.abs(batched).max() > 0
+    np.testing.assert_allclose(batched, onnx_policy.act_batch(zl, zf, fm), atol=1e-4)
+    assert not batched[:, 1:][~fm].any()  # masked follower slots get no action
+    rng = np.random.default_rng(3)
+    views = {"leader_view_mask": rng.random((16, 5)) < 0.7, "follower_view_mask": rng.random((16, 5, 5)) < 0.7,
+             "follower_leader_valid": rng.random((16, 5)) < 0.7}
+    np.testing.assert_allclose(torch_policy.act_batch(zl, zf, fm, **views), onnx_policy.act_batch(zl, zf, fm, **views), atol=1e-4)
