@@ -223,7 +223,10 @@ class NetSitlRun(SitlRun):
                      f", router {self.topo.router_ns}, routers per {self.net.routers}, agents as {self.net.agent_mode}s, "
                      f"link {asdict(self.net.link.impairment)}")
             (self.o.out).mkdir(parents=True, exist_ok=True)
-            (self.o.out / "netns.json").write_text(json.dumps(self._describe(), indent=2))
+            # atomically: whoever watches the run (the tests, a cleanup) reads the whole topology or none of it
+            tmp = self.o.out / "netns.json.tmp"
+            tmp.write_text(json.dumps(self._describe(), indent=2))
+            tmp.replace(self.o.out / "netns.json")
             with in_netns(self.topo.hosts["gs"].netns):  # the ground station's Zenoh session opens on its host
                 return super().run()
         finally:
