@@ -9,7 +9,8 @@ vehicles of the colliding pair (the pair closest along the last step); and, at a
 episodes still flying of their closest pair, which is where the formation settles, and the share of them with every
 follower in formation; the step at which each episode first had every follower in formation (the gathering after the
 spawn, which no policy can make shorter than the turn and the speed difference allow, and which FKR counts against
-the policy) and the FKR the same episodes give. The last line is one JSON object with every figure. Use a validation seed (1 or 2) when the answer steers a design or a training choice."""
+the policy) and the FKR the same episodes give. The last line is one JSON object with every figure. Use a validation
+seed (1 or 2) when the answer steers a design or a training choice."""
 
 from __future__ import annotations
 
