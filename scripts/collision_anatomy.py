@@ -50,8 +50,7 @@ def anatomy(policy, world: str, episodes: int, seed: int, safety=None) -> dict:
     done = np.zeros(episodes, bool)
     closest_by_step: dict[int, list[float]] = {s: [] for s in PROBE_STEPS}
     formed_by_step: dict[int, float | None] = {s: None for s in PROBE_STEPS}
-    formation_steps = np.zeros(episodes)
-    length = np.zeros(episodes)
+    fkr = np.zeros(episodes)  # the scorer's, read when each episode ends
     gathered_at = np.full(episodes, -1)
     outcomes: Counter = Counter()
     crashes = []
@@ -65,8 +64,6 @@ def anatomy(policy, world: str, episodes: int, seed: int, safety=None) -> dict:
         d = closest_approach(before[:, i, :2], after[:, i, :2], before[:, j, :2], after[:, j, :2])
         d = np.where(pair_ok, d, np.inf)
         formed = res.info["in_formation"] & ~done
-        formation_steps += formed
-        length += ~done
         gathered_at[formed & (gathered_at < 0)] = step + 1
         if step + 1 in closest_by_step:
             closest_by_step[step + 1] = [float(x) for x in d.min(axis=1)[~done]]
@@ -74,6 +71,7 @@ def anatomy(policy, world: str, episodes: int, seed: int, safety=None) -> dict:
         finished = res.info["done"] & ~done
         for e in np.flatnonzero(finished):
             outcome = int(res.info["outcome"][e])
+            fkr[e] = res.info["episode"]["fkr"][e]
             outcomes[OUTCOME_NAMES[outcome]] += 1
             if outcome == VEHICLE_COLLISION:
                 p = int(np.argmin(d[e]))
@@ -94,7 +92,7 @@ def anatomy(policy, world: str, episodes: int, seed: int, safety=None) -> dict:
             "in_formation_share_at_step": {str(s): v for s, v in formed_by_step.items()},
             "gathered_episodes": int(gathered.size),
             "gathered_at_step_median": float(np.median(gathered)) if gathered.size else None,
-            "fkr": round(float(np.mean(formation_steps / np.maximum(length, 1))), 4), "collisions": crashes}
+            "fkr": round(float(fkr.mean()), 4), "collisions": crashes}
 
 
 def main(argv: list[str] | None = None) -> int:
