@@ -12,6 +12,12 @@ round by round), labels every state it visits with the teacher's action, adds th
 student to the whole dataset. Copying only the teacher's own flights (behaviour cloning) would teach the student
 nothing about the states its own small errors lead to.
 
+Labels: the teacher reads the noise-free observations (`BatchedSwarmEnv.true_observation`; a privileged teacher,
+as in Chen, Zhou, Koltun and Kraehenbuehl, "Learning by Cheating", CoRL 2019), the student the noisy ones it will
+fly with. At the world's noise (0.1 on every component, headings included) the teacher's own actions from noisy
+and from noise-free observations differ by a mean squared 0.12 (followers' u) and 0.10 (omega) in normalised
+units, a floor that a fit to noisy labels cannot go below (`labels = "observed"` keeps them).
+
 What is fitted: the deterministic action tanh(mu) of each actor, to the teacher's normalised action, by squared
 error (followers masked by the follower mask), and log sigma towards LOG_STD_TARGET so that the stochastic policy
 a later swarm-train fine-tune starts from is narrow. The networks are exactly swarm-train's (the --config's
@@ -70,6 +76,7 @@ class DistillSettings:
     dataset_size: int = 400_000
     select_every: int = 4
     select_episodes: int = 100
+    labels: str = "true"  # the teacher labels from "true" (noise-free) or "observed" (the student's noisy) observations
 
 
 class Dataset:
@@ -185,7 +192,8 @@ class Distiller:
         for k, env in enumerate(self.envs):
             zl, zf, fm = self.obs[k]
             for _ in range(s.steps_per_round):
-                label = unscale_action(self.teacher.act_batch(zl, zf, fm), env.roles)
+                seen = env.true_observation() if s.labels == "true" else (zl, zf, fm)
+                label = unscale_action(self.teacher.act_batch(*seen), env.roles)
                 flown = self._student_actions(zl, zf, fm) if mix < 1.0 else label
                 if 0.0 < mix < 1.0:
                     flown = np.where((self.np_rng.random(env.num_envs) < mix)[:, None, None], label, flown)
@@ -253,10 +261,23 @@ class Distiller:
 
 def _settings(args: argparse.Namespace, saved: dict | None) -> DistillSettings:
     s = DistillSettings(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()}) if saved else DistillSettings()
-    if args.rounds is not None:
-        s = DistillSettings(**(asdict(s) | {"rounds": args.rounds}))
+    changes = {} if args.rounds is None else {"rounds": args.rounds}
+    for item in getattr(args, "set", None) or []:
+        key, sep, value = item.partition("=")
+        if not sep or key not in DistillSettings.__dataclass_fields__:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE with KEY one of {sorted(DistillSettings.__dataclass_fields__)}")
+        default = getattr(DistillSettings(), key)
+        try:
+            changes[key] = (tuple(type(default[0])(x) for x in value.split(",")) if isinstance(default, tuple)
+                            else type(default)(value))
+        except ValueError as exc:
+            raise ConfigError(f"--set {item!r}: {exc}") from exc
+    if changes:
+        s = DistillSettings(**(asdict(s) | changes))
     if len(s.world_weights) != len(s.worlds):
         raise ConfigError("distillation: one world weight per world")
+    if s.labels not in ("true", "observed"):
+        raise ConfigError(f"distillation: labels must be 'true' or 'observed', got {s.labels!r}")
     return s
 
 
@@ -266,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("runs/distill/s1"))
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--rounds", type=int, default=None, help=f"DAgger rounds (default {DistillSettings.rounds})")
+    ap.add_argument("--set", action="append", metavar="KEY=VALUE",
+                    help="a DistillSettings field (e.g. labels=observed, grad_steps_per_round=300); with --resume it changes the saved")
     ap.add_argument("--max-minutes", type=float, default=600.0)
     ap.add_argument("--resume", action="store_true", help="go on from out/checkpoint.pt")
     ap.add_argument("--teacher-only", action="store_true", help="score the teacher on world5 (seed 1, 100 episodes) and stop")

@@ -168,13 +168,14 @@ class BatchedSwarmEnv:
         return self._observe_arrays(self.leader[idx], self.followers[idx], self.follower_mask[idx], self.goal[idx],
                                     self.obstacles[idx], self.obstacle_mask[idx], self.episode_seed[idx], self.t[idx], geometry)
 
-    def _observe_arrays(self, lead, followers, fm, goal, obstacles, obstacle_mask, episode_seed, t, geometry=None):
+    def _observe_arrays(self, lead, followers, fm, goal, obstacles, obstacle_mask, episode_seed, t, geometry=None,
+                        noisy: bool = True):
         dist, bearing = self._geometry_arrays(lead, followers, obstacles, obstacle_mask) if geometry is None else geometry
         rng_all, brg_all = sensor_reading(dist, bearing)
         F, D = self.max_followers, self.obs_dim
         prof = self.world.observation_profile
         noise = None
-        if self.world.noise_std > 0:
+        if noisy and self.world.noise_std > 0:
             counter = t.astype(np.uint64) * np.uint64(16) + np.uint64(_NOISE_STREAM)
             noise = rng.normal(episode_seed, counter, (1 + F) * D).reshape(-1, 1 + F, D) * self.world.noise_std
         brg_l, brg_f = (brg_all[:, 0], brg_all[:, 1:]) if np.ndim(brg_all) else (brg_all, brg_all)
@@ -235,6 +236,12 @@ class BatchedSwarmEnv:
         return StepResult(z_l, z_f, fm, r_l, r_f, terminated, truncated, info)
 
     # -- ground truth -----------------------------------------------------------------------
+    def true_observation(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(z_L, z_F, follower_mask) of every slot as the vehicles would read them without noise: what a
+        privileged teacher labels from (policies.distill). Draws nothing, so the episodes are unchanged."""
+        return self._observe_arrays(self.leader, self.followers, self.follower_mask, self.goal, self.obstacles,
+                                    self.obstacle_mask, self.episode_seed, self.t, noisy=False)
+
     def ground_truth(self) -> dict[str, np.ndarray]:
         """Noise-free state of every slot (copies)."""
         return {"leader": self.leader.copy(), "followers": self.followers.copy(), "follower_mask": self.follower_mask.copy(),

@@ -121,3 +121,37 @@ def test_settings_with_one_weight_per_world_only(bad, tmp_path):
     import argparse
     with pytest.raises(ValueError, match="one world weight per world"):
         _settings(argparse.Namespace(rounds=None), {**DistillSettings().__dict__, **bad})
+
+
+def test_true_observation_is_the_observation_without_its_noise_and_draws_nothing():
+    from sim.env import BatchedSwarmEnv
+
+    noisy = BatchedSwarmEnv("world5", 4, observation_profile="extended")
+    quiet = BatchedSwarmEnv("world5", 4, observation_profile="extended", noise_std=0.0)
+    zl, zf, _ = noisy.reset(seeds=np.arange(4))
+    ql, qf, _ = quiet.reset(seeds=np.arange(4))
+    tl, tf, tm = noisy.true_observation()
+    assert np.allclose(tl, ql) and np.allclose(tf, qf)  # the noise-free world reads the same
+    assert not np.allclose(tl, zl)  # and the noisy one differs from it by its noise only
+    assert np.abs(tl - zl).max() < 1.0
+    again = BatchedSwarmEnv("world5", 4, observation_profile="extended")
+    again.reset(seeds=np.arange(4))
+    act = np.zeros((4, 6, 2))
+    a, b = noisy.step(act), again.step(act)  # calling it changed nothing of the episodes
+    assert np.array_equal(a.obs_followers, b.obs_followers)
+
+
+def test_settings_from_the_command_line_are_checked():
+    import argparse
+
+    from policies.distill import _settings
+    from sim.config_schema import ConfigError
+
+    s = _settings(argparse.Namespace(rounds=7, set=["labels=observed", "world_weights=0.5,0.5", "worlds=world4,world5"]), None)
+    assert s.rounds == 7 and s.labels == "observed" and s.worlds == ("world4", "world5") and s.world_weights == (0.5, 0.5)
+    with pytest.raises(ConfigError, match="KEY one of"):
+        _settings(argparse.Namespace(rounds=None, set=["colour=red"]), None)
+    with pytest.raises(ConfigError, match="labels must be"):
+        _settings(argparse.Namespace(rounds=None, set=["labels=psychic"]), None)
+    with pytest.raises(ConfigError, match="batch"):
+        _settings(argparse.Namespace(rounds=None, set=["batch=many"]), None)
