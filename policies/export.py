@@ -148,6 +148,8 @@ def export_policy(checkpoint: str | Path, out: str | Path, evaluation: dict | No
         training = {"checkpoint": str(checkpoint), "commit": state.get("commit", "unknown"), "config": cfg,
                     "counters": state.get("counters", {}), "curriculum": state.get("curriculum", {}).get("history", []),
                     "sac": learner.cfg.to_dict()}
+        if "distill" in state:  # taught by policies.distill: say so, with its settings
+            training["distill"] = state["distill"]
         manifest = build_manifest(tmp, learner.cfg.profile, max_followers, cfg.get("run", {}).get("algorithm", "acmasac"),
                                   training, evaluation)
         (tmp / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2, default=str))

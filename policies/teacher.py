@@ -55,13 +55,18 @@ class TeacherParams:
     obstacle_speed: float = 30.0  # m/s of push per unit of closeness (closeness = (range - d) / 25 m, at most 2)
     heading_gain: float = 2.5  # 1/s
     speed_tau: float = 0.4  # s
+    smooth_speed: bool = False
 
 
 def steer(x: np.ndarray, y: np.ndarray, v: np.ndarray, psi: np.ndarray, vx: np.ndarray, vy: np.ndarray,
           lim: RoleLimits, params: TeacherParams) -> np.ndarray:
     """Physical [u, omega] (..., 2) that turn a unicycle (x, y, v, psi) onto the wanted velocity (vx, vy)."""
     err = wrap_angle(np.arctan2(vy, vx) - psi)
-    speed = np.where(np.abs(err) > np.pi / 2, lim.v_min, np.hypot(vx, vy))  # far off course: turn tight, slow
+    speed = np.clip(np.hypot(vx, vy), lim.v_min, lim.v_max)
+    if params.smooth_speed:  # off course: slower, continuously, down to the floor at 90 degrees (a tighter turn)
+        speed = lim.v_min + (speed - lim.v_min) * np.clip(np.cos(err), 0.0, 1.0)
+    else:
+        speed = np.where(np.abs(err) > np.pi / 2, lim.v_min, speed)
     omega = np.clip(params.heading_gain * err, -lim.omega_max, lim.omega_max)
     u = np.clip((np.clip(speed, lim.v_min, lim.v_max) - v) / params.speed_tau, -lim.u_max, lim.u_max)
     return np.stack([u, omega], axis=-1)

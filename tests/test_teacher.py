@@ -94,7 +94,11 @@ def test_distillation_fits_the_teacher_checkpoints_and_resumes(tmp_path):
     snap = tmp_path / "run" / "snaps" / "policy_r0002.pt"
     summary, _ = evaluate(TorchSwarmPolicy(snap), "world5", 2, 1, progress=False)  # a swarm-eval-readable snapshot
     assert summary["episodes"] == 2
+    from policies.export import export_policy
+    folder = export_policy(snap, tmp_path / "exported")  # and exports as any swarm-train snapshot does
     import json
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["training"]["distill"]["rounds"] == 2  # the manifest says how the policy was taught
     sel = json.loads((tmp_path / "run" / "selection.json").read_text())
     assert sel["best"]["round"] == 2 and sel["validation"]["seed"] == 1
 
