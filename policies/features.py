@@ -58,13 +58,18 @@ def follower_feature_dim(profile: str) -> int:
 # which a teammate 5 m away is a difference of 0.01 in normalised x; steering clear of it needs
 # the offset itself. RELATIVE_RANGE sets where a neighbour starts to count as close.
 RELATIVE_RANGE = 30.0  # m
-RELATIVE_DIM = 7
+RELATIVE_DIM = 11
+# the pair's closest point of approach if both flew straight on: a pair 50 m
+# apart closing at 40 m/s is on a collision course that distance alone shows only under a second before contact
+CPA_RANGE = 20.0  # m, a closest approach nearer than this counts
+CPA_HORIZON = 4.0  # s, how far ahead it counts
 
 
 def relative_features(z_query: torch.Tensor, z_keys: torch.Tensor) -> torch.Tensor:
     """(..., Nq, D) and (..., Nk, D) raw z vectors (either role: [x, y, v, psi] lead both) ->
-    (..., Nq, Nk, 7): key offset (fwd, left) squashed, closeness max(0, 1 - d / RELATIVE_RANGE),
-    closeness times the unit offset (the repulsion direction), relative velocity (fwd, left)."""
+    (..., Nq, Nk, 11): key offset (fwd, left) squashed, closeness max(0, 1 - d / RELATIVE_RANGE),
+    closeness times the unit offset (the repulsion direction), relative velocity (fwd, left), and of the
+    closest point of approach on straight courses: its urgency, its time, and the urgency times its direction."""
     q, k = z_query.unsqueeze(-2), z_keys.unsqueeze(-3)
     psi = q[..., 3]
     fwd, left = _heading_frame(k[..., 0] - q[..., 0], k[..., 1] - q[..., 1], psi)
@@ -73,5 +78,10 @@ def relative_features(z_query: torch.Tensor, z_keys: torch.Tensor) -> torch.Tens
     vx = k[..., 2] * torch.cos(k[..., 3]) - q[..., 2] * torch.cos(psi)
     vy = k[..., 2] * torch.sin(k[..., 3]) - q[..., 2] * torch.sin(psi)
     vf, vl = _heading_frame(vx, vy, psi)
-    parts = [torch.tanh(fwd / 20.0), torch.tanh(left / 20.0), close, close * fwd / d, close * left / d, vf / 20.0, vl / 20.0]
+    t_cpa = torch.clamp(-(fwd * vf + left * vl) / (vf * vf + vl * vl + 1e-3), 0.0, CPA_HORIZON)
+    f_cpa, l_cpa = fwd + vf * t_cpa, left + vl * t_cpa
+    d_cpa = torch.sqrt(f_cpa * f_cpa + l_cpa * l_cpa + 1e-6)
+    urgency = torch.relu(1.0 - d_cpa / CPA_RANGE) * (1.0 - t_cpa / CPA_HORIZON)
+    parts = [torch.tanh(fwd / 20.0), torch.tanh(left / 20.0), close, close * fwd / d, close * left / d, vf / 20.0, vl / 20.0,
+             urgency, t_cpa / CPA_HORIZON, urgency * f_cpa / (d_cpa + 1.0), urgency * l_cpa / (d_cpa + 1.0)]
     return torch.stack(parts, dim=-1)
