@@ -59,8 +59,10 @@ def follower_feature_dim(profile: str) -> int:
 # the offset itself. RELATIVE_RANGE sets where a neighbour starts to count as close.
 RELATIVE_RANGE = 30.0  # m
 RELATIVE_DIM = 11
-# the pair's closest point of approach if both flew straight on: a pair 50 m
-# apart closing at 40 m/s is on a collision course that distance alone shows only under a second before contact
+# The pair's closest point of approach if both flew straight on: a pair 50 m apart closing at 40 m/s is on a
+# collision course that distance alone shows only under a second before contact. With these four the distilled
+# student copies the teacher's closest-approach push (policies.teacher; docs/safety.md, section 4: validation SR
+# 0.93-0.96 against 0.79-0.83 without them, same run otherwise). Checkpoints made with the first 7 do not load.
 CPA_RANGE = 20.0  # m, a closest approach nearer than this counts
 CPA_HORIZON = 4.0  # s, how far ahead it counts
 

@@ -16,6 +16,7 @@ from typing import Any
 from torch import nn
 
 from policies.acmasac import ACMASAC, SACConfig
+from policies.features import RELATIVE_DIM
 from policies.mlp_learners import MADDPG, MASAC, MLPConfig
 from policies.pooling import MeanPoolBlock, TwinMeanPool
 
@@ -80,6 +81,10 @@ def learner_from_state(state: dict) -> nn.Module:
             raise ValueError("the checkpoint is stamped 'cmasac' but holds attention weights: it was trained before "
                              "run.algorithm selected a method, so it is AC-MASAC, not C-MASAC")
         learner = build_learner(algorithm, sac, MLPConfig(), 0)
+        pair = s["leader"].get("attn.rel.weight")
+        if pair is not None and pair.shape[1] != RELATIVE_DIM:
+            raise ValueError(f"the checkpoint's networks read {pair.shape[1]} pair features, this code computes {RELATIVE_DIM} "
+                             "(policies/features.py): it was made before the closest-approach features")
     learner.leader.load_state_dict(s["leader"])
     learner.follower.load_state_dict(s["follower"])
     learner.eval()

@@ -63,7 +63,7 @@ class WorldConfig:
     # every vehicle placed before it (the leader included) for this many seconds, all flying straight at their spawn
     # velocities; its heading is then drawn per candidate. 0: headings drawn regardless of course (the paper's
     # spawn, which starts some pairs on collisions no filter can avoid, docs/safety.md)
-    follower_spawn_clear_s: float = 0.0
+    follower_spawn_clear_s: float = 2.0
     follower_far_x: Range = (466.0, 630.0)
     follower_far_y: Range = (75.0, 201.0)
     follower_speed: Range = (10.0, 30.0)

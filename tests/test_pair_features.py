@@ -1,4 +1,4 @@
-"""The closest-point-of-approach pair features (branch safe-cpa): they tell a collision course from a pass, early."""
+"""The closest-point-of-approach pair features (policies.features): they tell a collision course from a pass, early."""
 
 from __future__ import annotations
 
@@ -37,3 +37,16 @@ def test_the_closest_approach_direction_says_which_side_and_self_is_finite():
     assert left[10] > 0.0 > right[10]
     self_pair = pair(me, me)
     assert torch.isfinite(self_pair).all()
+
+
+def test_a_checkpoint_made_with_the_first_seven_pair_features_is_refused_by_name():
+    from policies.acmasac import SACConfig
+    from policies.methods import build_learner, learner_from_state
+    from policies.train_config import MLPConfig
+
+    learner = build_learner("acmasac", SACConfig(profile="extended"), MLPConfig(), 5)
+    state = learner.policy_state()
+    for actor in ("leader", "follower"):
+        state[actor] = {k: (v[:, :7] if k.endswith("rel.weight") else v) for k, v in state[actor].items()}
+    with pytest.raises(ValueError, match="7 pair features, this code computes 11"):
+        learner_from_state({"learner": state, "config": {"run": {"algorithm": "acmasac"}}})

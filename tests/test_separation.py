@@ -129,7 +129,7 @@ def test_the_paper_world_overrides_undo_every_safe_world_key():
 def test_default_worlds_are_the_safe_world():
     for name in ("world1", "world2", "world3", "world4", "world5", "world5_meanmatch"):
         w = load_world(name)
-        assert (w.vehicle_collision_radius, w.separation_radius) == (3.0, 20.0), name
+        assert (w.vehicle_collision_radius, w.separation_radius, w.follower_spawn_clear_s) == (3.0, 20.0, 2.0), name
 
 
 @pytest.mark.parametrize("key, value, expected", [
