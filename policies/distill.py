@@ -259,6 +259,36 @@ class Distiller:
                 break
 
 
+def plot_selection(run: Path, png: Path, mark_round: int | None = None) -> Path:
+    """The run's validation scores by round (SR, FKR and vehicle collisions of selection.json) as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    doc = json.loads((run / "selection.json").read_text())
+    rows = doc["scores"]
+    r = [x["round"] for x in rows]
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
+    a1.plot(r, [x["sr"] for x in rows], "o-", label="SR")
+    a1.plot(r, [x["fkr"] for x in rows], "s-", label="FKR")
+    a1.set_ylim(0, 1)
+    a1.legend()
+    a1.set_title(f"{run.name}: DAgger rounds, validation (world5, seed {doc['validation']['seed']}, "
+                 f"{doc['validation']['episodes']} episodes, filter off)")
+    a2.bar(r, [x["vehicle_collision"] for x in rows], width=1.5)
+    a2.set_ylabel("vehicle collisions")
+    a2.set_xlabel("round")
+    for ax in (a1, a2):
+        if mark_round is not None:
+            ax.axvline(mark_round, color="k", ls="--", lw=0.8)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return png
+
+
 def _settings(args: argparse.Namespace, saved: dict | None) -> DistillSettings:
     s = DistillSettings(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items()}) if saved else DistillSettings()
     changes = {} if args.rounds is None else {"rounds": args.rounds}
@@ -292,11 +322,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-minutes", type=float, default=600.0)
     ap.add_argument("--resume", action="store_true", help="go on from out/checkpoint.pt")
     ap.add_argument("--teacher-only", action="store_true", help="score the teacher on world5 (seed 1, 100 episodes) and stop")
+    ap.add_argument("--plot", type=Path, metavar="PNG", help="plot the run's validation scores (selection.json) to PNG and stop")
+    ap.add_argument("--mark-round", type=int, help="with --plot: draw a line at this round (the shipped snapshot)")
     args = ap.parse_args(argv)
     try:
         if args.teacher_only:
             summary, _ = evaluate(FormationTeacher(), "world5", 100, VALIDATION_SEED, progress=False)
             print(json.dumps({k: summary[k] for k in ("sr", "fkr", "collisions_by_cause", "min_separation", "mean_success_length")}))
+            return 0
+        if args.plot:
+            print(plot_selection(args.out, args.plot, args.mark_round))
             return 0
         cfg = load_train_config(args.config)
         cfg = apply_overrides(cfg, [f"run.seed={args.seed}", 'run.profile="extended"'])
@@ -305,6 +340,9 @@ def main(argv: list[str] | None = None) -> int:
         if saved:
             d.restore(saved)
             print(f"[distill] resumed at round {d.round}", flush=True)
+        with open(args.out / "resumes.jsonl", "a") as fh:  # every session's command line, for the record
+            fh.write(json.dumps({"argv": sys.argv, "round": d.round, "commit": git_commit(), "settings": asdict(d.s)}) + "\n")
+        (args.out / "config.json").write_text(json.dumps(d.cfg.to_dict() | {"distill": asdict(d.s)}, indent=1, default=str))
         d.run(args.max_minutes)
         return 0
     except (ConfigError, FileNotFoundError, ValueError) as e:

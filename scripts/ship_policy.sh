@@ -36,10 +36,15 @@ rows = {"0.0": ev["world5"]} | {p: json.loads((tmp / f"drop_{p}.json").read_text
 from sim.plotting import plot_metrics
 plot_metrics({f"p_drop {p}": s for p, s in rows.items()}, out / "robustness_world5.png", title="world5, teammate updates dropped (masked)")
 PY
-shipped_ep=$("$bin/python" -c "import sys; from policies.checkpoint import load; print(load(sys.argv[1])['counters']['episodes'])" "$ckpt")
-"$bin/python" -m policies.curves "$run" --out "$out/training_curve.png" --mark-episode "$shipped_ep"
+if [ -f "$run/selection.json" ] && [ ! -f "$run/episodes.csv" ]; then  # a policies.distill run: its validation rounds
+    shipped_round=$("$bin/python" -c "import sys; from policies.checkpoint import load; print(load(sys.argv[1])['counters']['rounds'])" "$ckpt")
+    "$bin/python" -m policies.distill --out "$run" --plot "$out/training_curve.png" --mark-round "$shipped_round"
+else
+    shipped_ep=$("$bin/python" -c "import sys; from policies.checkpoint import load; print(load(sys.argv[1])['counters']['episodes'])" "$ckpt")
+    "$bin/python" -m policies.curves "$run" --out "$out/training_curve.png" --mark-episode "$shipped_ep"
+fi
 mkdir -p "$out/training"
-for f in config.json curriculum.json resumes.jsonl selection.log episodes.csv; do [ -f "$run/$f" ] && cp "$run/$f" "$out/training/"; done
+for f in config.json curriculum.json resumes.jsonl selection.log selection.json episodes.csv; do [ -f "$run/$f" ] && cp "$run/$f" "$out/training/"; done
 cat > "$out/COMMAND.md" <<TXT
 # How this policy was produced
 

@@ -68,7 +68,11 @@ class SafetyParams:
     margin: float = 5.0  # m, kept beyond the obstacle collision radius
     obstacle_radius: float = COLLISION_RADIUS  # m, what counts as hitting an obstacle (the world's rule)
     gamma: float = 2.0  # 1/s, how fast a barrier may fall towards 0 (larger: later, harder swerves)
-    horizon_s: float = 4.0  # s, only neighbours that could reach the keep-out radius this soon constrain
+    # s, only neighbours that could reach the keep-out radius this soon constrain. 1.5 s rather than 4 s: at 4 s a
+    # follower moving up to its slot 24 m behind the leader may close at only (d - 7 m) / 4 s, and one at the edge
+    # of an obstacle's cone is carried round it the long way, so a formation that keeps its distance lost a fifth
+    # of its FKR to the filter (docs/safety.md, section 3); the adversarial cases hold at 1.5 s
+    horizon_s: float = 1.5
     max_age_s: float = 2.0  # s, older teammate samples are forgotten
     share: float = 0.5  # our part of a teammate pair's condition (the teammate takes the rest)
     trust_age_s: float = 0.3  # s, a teammate heard less recently may have lost its filter: we take it all
