@@ -321,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="a DistillSettings field (e.g. labels=observed, grad_steps_per_round=300); with --resume it changes the saved")
     ap.add_argument("--max-minutes", type=float, default=600.0)
     ap.add_argument("--resume", action="store_true", help="go on from out/checkpoint.pt")
+    ap.add_argument("--init", type=Path, metavar="SNAPSHOT", help="start the student from this snapshot's actors (a new run)")
     ap.add_argument("--teacher-only", action="store_true", help="score the teacher on world5 (seed 1, 100 episodes) and stop")
     ap.add_argument("--plot", type=Path, metavar="PNG", help="plot the run's validation scores (selection.json) to PNG and stop")
     ap.add_argument("--mark-round", type=int, help="with --plot: draw a line at this round (the shipped snapshot)")
@@ -340,6 +341,11 @@ def main(argv: list[str] | None = None) -> int:
         if saved:
             d.restore(saved)
             print(f"[distill] resumed at round {d.round}", flush=True)
+        elif args.init:
+            start = load(args.init)["learner"]
+            d.learner.leader.load_state_dict(start["leader"])
+            d.learner.follower.load_state_dict(start["follower"])
+            print(f"[distill] student starts from {args.init}", flush=True)
         with open(args.out / "resumes.jsonl", "a") as fh:  # every session's command line, for the record
             fh.write(json.dumps({"argv": sys.argv, "round": d.round, "commit": git_commit(), "settings": asdict(d.s)}) + "\n")
         (args.out / "config.json").write_text(json.dumps(d.cfg.to_dict() | {"distill": asdict(d.s)}, indent=1, default=str))
