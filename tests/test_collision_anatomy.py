@@ -10,13 +10,13 @@ import sys
 from policies.evaluate import evaluate, load_policy
 from script_util import ROOT, load_script
 
-SHIPPED = ROOT / "policies" / "pretrained" / "acmasac"
+COLLIDING = ROOT / "policies" / "pretrained" / "acmasac-paper-world"  # trained in the paper's world
 
 
 def test_anatomy_counts_the_collisions_swarm_eval_counts():
-    # The shipped policy was trained in the paper's world and stacks its followers: in the safe world most of its
-    # episodes end in a vehicle collision, which is what the script must take apart.
-    policy = load_policy(SHIPPED)
+    # The paper-world policy stacks its followers: in the safe world most of its episodes end in a vehicle
+    # collision, which is what the script must take apart.
+    policy = load_policy(COLLIDING)
     out = load_script("scripts/collision_anatomy.py").anatomy(policy, "world5", 8, 1)
     summary, _ = evaluate(policy, "world5", 8, 1, progress=False)
     assert sum(out["outcomes"].values()) == 8
@@ -36,12 +36,12 @@ def test_anatomy_counts_the_collisions_swarm_eval_counts():
 
 
 def test_anatomy_prints_one_json_line_and_refuses_bad_input():
-    run = subprocess.run([sys.executable, str(ROOT / "scripts" / "collision_anatomy.py"), str(SHIPPED), "--episodes", "2"],
+    run = subprocess.run([sys.executable, str(ROOT / "scripts" / "collision_anatomy.py"), str(COLLIDING), "--episodes", "2"],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     doc = json.loads(run.stdout.strip().splitlines()[-1])
     assert doc["episodes"] == 2 and doc["safety"] is False
-    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "collision_anatomy.py"), str(SHIPPED), "--episodes", "0"],
+    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "collision_anatomy.py"), str(COLLIDING), "--episodes", "0"],
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2
     assert bad.stderr.strip().splitlines() == ["collision_anatomy: --episodes must be at least 1, got 0"]

@@ -23,6 +23,7 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink.dialects.v20 import ardupilotmega as mav2  # noqa: E402
 
 from sim.emulator import Emulator  # noqa: E402
+from sim.worlds import load_world  # noqa: E402
 
 TRACE = Path(__file__).parent / "data" / "emulator_unicycle_trace.npz"
 TICK = 1.0 / 50.0
@@ -91,7 +92,9 @@ def _setpoint_for(k: int, i: int, step: int) -> dict:
 
 def trace(flavour: str, start_at_spawn_state: bool) -> dict[str, np.ndarray]:
     """Fly the script and return the fleet state after every tick (and the episode's step records)."""
-    emu = Emulator(flavour=flavour, world="world5", seed=3, bind_base=0, send_base=None, speed=1.0,
+    # the trace was recorded with the spawn's course check off (it was off by default then): the same spawn
+    world = load_world("world5", follower_spawn_clear_s=0.0)
+    emu = Emulator(flavour=flavour, world=world, seed=3, bind_base=0, send_base=None, speed=1.0,
                    start_at_spawn_state=start_at_spawn_state, episode_steps=400, **UNICYCLE)
     emu.open()
     sc = Script(emu)
