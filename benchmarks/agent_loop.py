@@ -89,7 +89,7 @@ def run_case(vehicles: int, rate_hz: float, duration_s: float, policy: str, work
                 "--connect", f"udpout:127.0.0.1:{v['bind_port']}", "--policy", policy, "--swarm", gs.swarm,
                 "--zenoh-listen", f"tcp/127.0.0.1:{free_tcp_port()}", "--zenoh-connect", hub,
                 "--altitude", str(v["altitude"]), "--rate-hz", str(rate_hz), "--stats-out", str(path),
-                "--leader-lost-s", "600", "--stale-s", "600",  # benchmark the loop, not the failsafes
+                "--leader-lost-s", "60", "--stale-s", "60",  # benchmark the loop, not the failsafes (60 s: the bounds)
                 *(["--keys", str(keys)] if signed else ["--insecure-bus"])],
                 workdir / f"agent_{swarm}_{v['sysid']}.log")
         ids = [v["sysid"] for v in info["vehicles"]]
