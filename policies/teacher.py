@@ -55,18 +55,13 @@ class TeacherParams:
     obstacle_speed: float = 30.0  # m/s of push per unit of closeness (closeness = (range - d) / 25 m, at most 2)
     heading_gain: float = 2.5  # 1/s
     speed_tau: float = 0.4  # s
-    smooth_speed: bool = False
 
 
 def steer(x: np.ndarray, y: np.ndarray, v: np.ndarray, psi: np.ndarray, vx: np.ndarray, vy: np.ndarray,
           lim: RoleLimits, params: TeacherParams) -> np.ndarray:
     """Physical [u, omega] (..., 2) that turn a unicycle (x, y, v, psi) onto the wanted velocity (vx, vy)."""
     err = wrap_angle(np.arctan2(vy, vx) - psi)
-    speed = np.clip(np.hypot(vx, vy), lim.v_min, lim.v_max)
-    if params.smooth_speed:  # off course: slower, continuously, down to the floor at 90 degrees (a tighter turn)
-        speed = lim.v_min + (speed - lim.v_min) * np.clip(np.cos(err), 0.0, 1.0)
-    else:
-        speed = np.where(np.abs(err) > np.pi / 2, lim.v_min, speed)
+    speed = np.where(np.abs(err) > np.pi / 2, lim.v_min, np.clip(np.hypot(vx, vy), lim.v_min, lim.v_max))  # far off: tight
     omega = np.clip(params.heading_gain * err, -lim.omega_max, lim.omega_max)
     u = np.clip((np.clip(speed, lim.v_min, lim.v_max) - v) / params.speed_tau, -lim.u_max, lim.u_max)
     return np.stack([u, omega], axis=-1)
@@ -101,7 +96,8 @@ class FormationTeacher:
         p = self.params
         lx, ly, lv, lpsi, gx, gy = (zl[:, k] for k in range(6))
         spread = np.where(fm, np.hypot(zf[..., 0] - lx[:, None], zf[..., 1] - ly[:, None]), 0.0).max(axis=1)
-        speed = 10.0 + (p.cruise - 10.0) * np.clip((p.gather_range + 8.0 - spread) / 8.0, 0.0, 1.0)
+        floor = LEADER_LIMITS.v_min
+        speed = floor + (p.cruise - floor) * np.clip((p.gather_range + 8.0 - spread) / 8.0, 0.0, 1.0)
         gd = np.maximum(np.hypot(gx - lx, gy - ly), 1e-6)
         vx, vy = (gx - lx) / gd, (gy - ly) / gd
         rng, brg = zl[:, 7], zl[:, 8]
