@@ -4,14 +4,18 @@ the jitter of the tick period, for a 6-vehicle swarm at 10 Hz and 50 Hz of vehic
 signed and verified (Ed25519, swarm_bridge.auth) as it flies; `--unsigned-baseline` adds the same 10 Hz case on an
 unsigned bus for comparison. Also measured on their own: what signing one sample and verifying one sample cost.
 
-    .venv/bin/python benchmarks/agent_loop.py [--vehicles 6] [--duration 15] [--rates 10 50] [--unsigned-baseline]
+    .venv/bin/python benchmarks/agent_loop.py [--vehicles 6] [--duration 15] [--rates 10 50] [--repeats 3]
+        [--unsigned-baseline] [--policy DIR]
 
 Real processes: the emulator (speed 1, so vehicle time is wall time) and one swarm-agent per vehicle, Zenoh on
 127.0.0.1. Latency is measured inside each agent from just before the read of the state message (so parsing is
 included; the kernel's queueing before the loop wakes is not). An agent signs its observation right after the
 setpoint has left (off the state -> setpoint path) and verifies teammates' samples on Zenoh's threads, so signing
-shows in these figures only as competition for the CPU. Last line: JSON with p50_ms / p99_ms of the signed 10 Hz,
-6-vehicle case, the signing and verification costs, plus every case."""
+shows in these figures only as competition for the CPU. On a machine with fewer cores than processes the tail is
+set by who else wakes at the same instant (every vehicle's state arrives in the same emulator step), so it varies
+from run to run: `--repeats N` flies the signed 10 Hz case N times and reports each run's p99 and the p99 of all
+their ticks pooled. Last line: JSON with p50_ms / p99_ms of the signed 10 Hz, 6-vehicle case (pooled over the
+repeats), the signing and verification costs, plus every case."""
 
 from __future__ import annotations
 
@@ -33,7 +37,7 @@ from swarm_bridge.sitl.ground_station import GroundStation
 from swarm_bridge.ports import free_tcp_port
 from swarm_bridge.sitl.procs import ChildGroup
 
-POLICY = Path(__file__).resolve().parent.parent / "tests" / "data" / "policy_smoke"
+POLICY = Path(__file__).resolve().parent.parent / "policies" / "pretrained" / "acmasac"  # what the README flies
 
 
 def signing_costs(samples: int = 5000) -> dict:
@@ -114,7 +118,7 @@ def run_case(vehicles: int, rate_hz: float, duration_s: float, policy: str, work
     lat_ms, iv_ms = np.asarray(lat) * 1e3, np.asarray(intervals) * 1e3
     period = 1000.0 / rate_hz
     dev = np.abs(iv_ms - period)
-    return {"vehicles": vehicles, "rate_hz": rate_hz, "signed": signed, "samples": int(lat_ms.size),
+    return {"_lat_ms": lat_ms, "vehicles": vehicles, "rate_hz": rate_hz, "signed": signed, "samples": int(lat_ms.size),
             "p50_ms": float(np.percentile(lat_ms, 50)), "p99_ms": float(np.percentile(lat_ms, 99)),
             "max_ms": float(lat_ms.max()), "period_ms": period, "interval_mean_ms": float(iv_ms.mean()),
             "jitter_std_ms": float(iv_ms.std()), "jitter_p99_ms": float(np.percentile(dev, 99))}
@@ -127,6 +131,7 @@ def main() -> None:
     ap.add_argument("--rates", type=float, nargs="+", default=[10.0, 50.0])
     ap.add_argument("--policy", default=str(POLICY))
     ap.add_argument("--unsigned-baseline", action="store_true", help="also fly the 10 Hz case on an unsigned bus")
+    ap.add_argument("--repeats", type=int, default=1, help="fly the signed 10 Hz case this many times (pooled p99)")
     a = ap.parse_args()
     costs = signing_costs()
     for name, c in costs.items():
@@ -134,10 +139,15 @@ def main() -> None:
               f"{c['sign_p99_us']:.1f} us; verify (signature, roster, role, counter) p50 {c['verify_p50_us']:.1f} us, "
               f"p99 {c['verify_p99_us']:.1f} us", flush=True)
     cases = []
-    runs = [(hz, True) for hz in a.rates] + ([(10.0, False)] if a.unsigned_baseline else [])
+    if a.repeats < 1:
+        ap.error(f"--repeats must be at least 1, got {a.repeats}")
+    runs = [(hz, True) for hz in a.rates for _ in range(a.repeats if hz == 10.0 else 1)]
+    runs += [(10.0, False)] if a.unsigned_baseline else []
     with tempfile.TemporaryDirectory() as tmp:
-        for hz, signed in runs:
-            c = run_case(a.vehicles, hz, a.duration, a.policy, Path(tmp), signed)
+        for i, (hz, signed) in enumerate(runs):
+            work = Path(tmp) / f"case{i}"  # each case its own keys and logs
+            work.mkdir()
+            c = run_case(a.vehicles, hz, a.duration, a.policy, work, signed)
             cases.append(c)
             print(f"{a.vehicles} vehicles @ {hz:g} Hz, {'signed' if signed else 'UNSIGNED'} bus: state->setpoint "
                   f"p50 {c['p50_ms']:.2f} ms, p99 {c['p99_ms']:.2f} ms, "
@@ -147,12 +157,20 @@ def main() -> None:
     import os
     load = os.getloadavg()
     print(f"machine load average (1, 5, 15 min): {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores")
-    head = next((c for c in cases if c["rate_hz"] == 10.0 and c["signed"]), cases[0])
+    heads = [c for c in cases if c["rate_hz"] == 10.0 and c["signed"]] or cases[:1]
+    pooled = np.concatenate([c["_lat_ms"] for c in heads])
+    head = dict(heads[0], p50_ms=float(np.percentile(pooled, 50)), p99_ms=float(np.percentile(pooled, 99)))
+    if len(heads) > 1:
+        print(f"signed 10 Hz case, {len(heads)} runs pooled ({pooled.size} ticks): p50 {head['p50_ms']:.2f} ms, "
+              f"p99 {head['p99_ms']:.2f} ms; per run p99 " + ", ".join(f"{c['p99_ms']:.2f}" for c in heads) + " ms")
+    for c in cases:
+        del c["_lat_ms"]
     print(json.dumps({"p50_ms": round(head["p50_ms"], 3), "p99_ms": round(head["p99_ms"], 3), "signed": head["signed"],
                       "signing_us": costs, "vehicles": head["vehicles"], "rate_hz": head["rate_hz"], "bar_p99_ms": 5.0,
                       "safety_filter": "on",  # every swarm-agent runs its separation filter by default ([safety] enabled)
                       "passes": head["p99_ms"] < 5.0, "load_avg_1min": round(load[0], 2),
-                      "cpus": os.cpu_count(), "cases": cases}))
+                      "cpus": os.cpu_count(), "policy": a.policy, "repeats": len(heads),
+                      "p99_ms_per_run": [round(c["p99_ms"], 3) for c in heads], "cases": cases}))
 
 
 if __name__ == "__main__":

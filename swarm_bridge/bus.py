@@ -169,7 +169,8 @@ class Bus:
         # waited for, and express sends each at once, so a lost datagram loses one sample (docs/network.md)
         self._pub_obs = s.declare_publisher(self._obs_key, reliability=zenoh.Reliability.BEST_EFFORT, express=True)
         self._pub_status = s.declare_publisher(self._status_key, reliability=zenoh.Reliability.BEST_EFFORT)
-        self._subs = [s.declare_subscriber(obs_key(self.swarm, "*"), self._on_obs),
+        # remote origin only: our own samples would cost a callback (and the GIL) each tick just to be dropped
+        self._subs = [s.declare_subscriber(obs_key(self.swarm, "*"), self._on_obs, allowed_origin=zenoh.Locality.REMOTE),
                       s.declare_subscriber(mission_key(self.swarm), self._on_mission)]
         return self
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import logging
 import signal
 import sys
@@ -112,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ManifestError, LinkError, KeyDirError, BusConfigError, ValueError, OSError) as exc:
         print(f"swarm-agent: {exc}", file=sys.stderr)
         return 2
+    # The loaded policy, keys and config live as long as the process: move them out of the collector's view, and
+    # collect the young generation less often, so that a full collection does not land inside a control tick.
+    gc.freeze()
+    gc.set_threshold(20_000, 50, 1000)
     try:
         asyncio.run(_serve(agent))
     except BusConfigError as exc:  # a config file Zenoh refuses, a certificate that does not load

@@ -143,30 +143,71 @@ class FilterResult:
     neighbours: np.ndarray  # (...,) int, how many neighbours constrained the vehicle
 
 
+def _pair(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(..., 2) from two same-shape arrays: np.stack's result at a fraction of its overhead on the tiny arrays of
+    one vehicle's tick."""
+    x, y = np.asarray(x), np.asarray(y)
+    out = np.empty(np.broadcast_shapes(x.shape, y.shape) + (2,), dtype=np.result_type(x, y))
+    out[..., 0] = x
+    out[..., 1] = y
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _pairs_of(rows: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i < j) of `rows` constraint lines, built once per size (np.triu_indices is slow to build)."""
+    i, j = np.triu_indices(rows, k=1)
+    i.flags.writeable = j.flags.writeable = False
+    return i, j
+
+
+_BOX_A = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])  # u >= lo, -u >= -hi, omega >= -1, -omega >= -1
+_BOX_A.flags.writeable = False
+
+
 def velocity(state: np.ndarray) -> np.ndarray:
     """World-frame velocity (..., 2) of states [x, y, v, psi]."""
-    return np.stack([state[..., 2] * np.cos(state[..., 3]), state[..., 2] * np.sin(state[..., 3])], axis=-1)
+    return _pair(state[..., 2] * np.cos(state[..., 3]), state[..., 2] * np.sin(state[..., 3]))
 
 
-def _barrier_rows(own: np.ndarray, other_pos: np.ndarray, other_vel: np.ndarray, radius: np.ndarray,
-                  share: np.ndarray, valid: np.ndarray, p: SafetyParams, bias_rad: float = 0.0):
-    """Half-planes a . (u, omega) >= b, one per neighbour: own (N, 4), other_pos / other_vel (N, K, 2),
-    radius / share (N, K), valid (N, K). Returns a (N, K, 2), b (N, K), active (N, K); inactive
-    rows read 0 >= -1."""
-    psi, v = own[:, None, 3], own[:, None, 2]
-    e = np.stack([np.cos(psi), np.sin(psi)], axis=-1)  # (N, 1, 2)
-    n = np.stack([-np.sin(psi), np.cos(psi)], axis=-1)
+@dataclass(frozen=True)
+class _Reach:
+    """Where each neighbour is relative to us and whether it can reach its keep-out radius within the horizon:
+    pr / q (N, K, 2) relative position and velocity, dist / speed / r (N, K), active (N, K)."""
+
+    pr: np.ndarray
+    q: np.ndarray
+    dist: np.ndarray
+    speed: np.ndarray
+    r: np.ndarray
+    active: np.ndarray
+
+
+def _reach(own: np.ndarray, other_pos: np.ndarray, other_vel: np.ndarray, radius: np.ndarray, valid: np.ndarray,
+           p: SafetyParams, bias_rad: float = 0.0) -> _Reach:
+    """own (N, 4), other_pos / other_vel (N, K, 2), radius / valid (N, K). Computed before any barrier so that a
+    vehicle with nobody in reach (the common case) skips the rest of the filter."""
     pr = other_pos - own[:, None, :2]  # (N, K, 2) neighbour relative to us
     if bias_rad:  # the right-of-way rule: the neighbour seen rotated to our left, so the cheaper dodge is to the right
         c_, s_ = np.cos(bias_rad), np.sin(bias_rad)
-        pr = np.stack([c_ * pr[..., 0] - s_ * pr[..., 1], s_ * pr[..., 0] + c_ * pr[..., 1]], axis=-1)
+        pr = _pair(c_ * pr[..., 0] - s_ * pr[..., 1], s_ * pr[..., 0] + c_ * pr[..., 1])
     q = other_vel - velocity(own)[:, None]
     dist = np.hypot(pr[..., 0], pr[..., 1])
     speed = np.hypot(q[..., 0], q[..., 1])
     r = radius + p.buffer + speed * DT  # plus one step of relative motion: the 10 Hz hold
     closing = np.maximum(0.0, -(pr * q).sum(-1) / np.maximum(dist, _TOL))
     active = valid & (dist < r + closing * p.horizon_s + 1.0)
+    return _Reach(pr, q, dist, speed, r, active)
 
+
+def _barrier_rows(own: np.ndarray, g: _Reach, share: np.ndarray, p: SafetyParams):
+    """Half-planes a . (u, omega) >= b, one per neighbour of `g` (see _reach), share (N, K) our part of each pair's
+    condition. Returns a (N, K, 2), b (N, K), active (N, K); inactive rows read 0 >= -1."""
+    psi, v = own[:, None, 3], own[:, None, 2]
+    cos, sin = np.cos(psi), np.sin(psi)
+    e = _pair(cos, sin)  # (N, 1, 2)
+    n = _pair(-sin, cos)
+    pr, q, dist, speed, r, active = g.pr, g.q, g.dist, g.speed, g.r, g.active
     outside = dist > r + _TOL
     root = np.sqrt(np.maximum(dist * dist - r * r, 0.0))
     unit_q = q / np.maximum(speed, _TOL)[..., None]
@@ -175,7 +216,7 @@ def _barrier_rows(own: np.ndarray, other_pos: np.ndarray, other_vel: np.ndarray,
     dh_dq = pr + np.where(outside, root, 0.0)[..., None] * unit_q
     c = (dh_dp * q).sum(-1) + p.gamma * h  # dh/dt with nobody accelerating, plus gamma h
     # our acceleration enters dh/dt as -dh_dq . (u e + v omega n)
-    a = np.stack([-(dh_dq * e).sum(-1), -v * (dh_dq * n).sum(-1)], axis=-1)
+    a = _pair(-(dh_dq * e).sum(-1), -v * (dh_dq * n).sum(-1))
     b = -share * c
     return np.where(active[..., None], a, 0.0), np.where(active, b, -1.0), active
 
@@ -191,12 +232,12 @@ def _solve_qp(x0: np.ndarray, a: np.ndarray, b: np.ndarray, n_box: int):
     # candidates: x0, its projection onto each line, the crossing of each pair of lines
     slack0 = (an * x0[:, None]).sum(-1) - bn
     proj = np.where(live[..., None], x0[:, None] - np.minimum(slack0, 0.0)[..., None] * an, x0[:, None])
-    i, j = np.triu_indices(C, k=1)
+    i, j = _pairs_of(C)
     a1, a2, b1, b2 = an[:, i], an[:, j], bn[:, i], bn[:, j]
     det = a1[..., 0] * a2[..., 1] - a1[..., 1] * a2[..., 0]
     ok = np.abs(det) > 1e-9
     sd = np.where(ok, det, 1.0)
-    cross = np.stack([(b1 * a2[..., 1] - b2 * a1[..., 1]) / sd, (a1[..., 0] * b2 - a2[..., 0] * b1) / sd], axis=-1)
+    cross = _pair((b1 * a2[..., 1] - b2 * a1[..., 1]) / sd, (a1[..., 0] * b2 - a2[..., 0] * b1) / sd)
     cross = np.where(ok[..., None], cross, x0[:, None])
     cand = np.concatenate([x0[:, None], proj, cross], axis=1)  # (N, 1 + C + P, 2)
     slack = np.einsum("nkd,ncd->nkc", cand, an) - bn[:, None]  # (N, candidates, C)
@@ -228,7 +269,6 @@ def filter_actions(own: np.ndarray, action: np.ndarray, roles: np.ndarray,
     N = own.shape[0]
     action = np.asarray(action, dtype=np.float64).reshape(N, 2)
     roles = np.broadcast_to(np.asarray(roles), (N,))
-    v_min, v_max, u_max, om_max = limit_arrays(roles)
     mates = np.asarray(mates, dtype=np.float64).reshape(N, -1, 4)
     age = np.clip(np.asarray(mate_age_s, dtype=np.float64).reshape(N, -1), 0.0, None)
     m_ok = np.asarray(mate_valid, dtype=bool).reshape(N, -1) & (age <= p.max_age_s)
@@ -240,29 +280,35 @@ def filter_actions(own: np.ndarray, action: np.ndarray, roles: np.ndarray,
     m_vel = velocity(mates)
     m_pos = mates[..., :2] + m_vel * age[..., None]
     drift = 0.5 * (_WORST_U + mates[..., 2] * _WORST_OMEGA) * age * age
+    reach = [_reach(own, m_pos, m_vel, p.d_safe + drift, m_ok, p, np.radians(p.right_of_way_deg))]
+    if obstacles.shape[1]:
+        reach.append(_reach(own, obstacles, np.zeros_like(obstacles), np.full(o_ok.shape, p.obstacle_radius + p.margin),
+                            o_ok, p))
+    if not any(g.active.any() for g in reach):  # nobody in reach: the action flies bit-equal
+        return FilterResult(action.copy(), np.zeros(N, bool), np.ones(N, bool), np.zeros(N, np.int64))
+    v_min, v_max, u_max, om_max = limit_arrays(roles)
     share = np.where(age <= p.trust_age_s, p.share, 1.0)
     if mate_roles is not None:
         follower_vs_leader = (roles == FOLLOWER)[:, None] & (np.asarray(mate_roles).reshape(N, -1) == LEADER)
         share = np.where(follower_vs_leader, 1.0, share)
-    rows = [_barrier_rows(own, m_pos, m_vel, p.d_safe + drift, share, m_ok, p, np.radians(p.right_of_way_deg))]
-    if obstacles.shape[1]:
-        rows.append(_barrier_rows(own, obstacles, np.zeros_like(obstacles), np.full(o_ok.shape, p.obstacle_radius + p.margin),
-                                  np.ones(o_ok.shape), o_ok, p))
+    rows = [_barrier_rows(own, reach[0], share, p)]
+    if len(reach) > 1:
+        rows.append(_barrier_rows(own, reach[1], np.ones(o_ok.shape), p))
     a = np.concatenate([r[0] for r in rows], axis=1)
     b = np.concatenate([r[1] for r in rows], axis=1)
     n_active = np.concatenate([r[2] for r in rows], axis=1).sum(-1)
 
     # in normalised action x = (u / u_max, omega / omega_max)
-    a = a * np.stack([u_max, om_max], axis=-1)[:, None]
-    x0 = np.clip(np.stack([action[:, 0] / u_max, action[:, 1] / om_max], axis=-1), -1.0, 1.0)
+    a = a * _pair(u_max, om_max)[:, None]
+    x0 = np.clip(_pair(action[:, 0] / u_max, action[:, 1] / om_max), -1.0, 1.0)
     # what the airframe can do this step: the speed floor and ceiling bound u too
     u_lo = np.maximum(-1.0, (v_min - own[:, 2]) / (DT * u_max))
     u_hi = np.minimum(1.0, (v_max - own[:, 2]) / (DT * u_max))
     u_lo = np.minimum(u_lo, u_hi)
-    box_a = np.broadcast_to(np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]), (N, 4, 2))
+    box_a = np.broadcast_to(_BOX_A, (N, 4, 2))
     box_b = np.stack([u_lo, -u_hi, np.full(N, -1.0), np.full(N, -1.0)], axis=-1)
     # a u past the floor or ceiling is flown as the floor or ceiling: test the action as flown
-    x_flown = np.stack([np.clip(x0[:, 0], u_lo, u_hi), x0[:, 1]], axis=-1)
+    x_flown = _pair(np.clip(x0[:, 0], u_lo, u_hi), x0[:, 1])
 
     out = action.copy()
     intervened = np.zeros(N, bool)
