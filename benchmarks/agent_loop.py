@@ -124,6 +124,20 @@ def run_case(vehicles: int, rate_hz: float, duration_s: float, policy: str, work
             "jitter_std_ms": float(iv_ms.std()), "jitter_p99_ms": float(np.percentile(dev, 99))}
 
 
+def cpu_times() -> list[int]:
+    """The machine's CPU time by kind since boot (/proc/stat, first line: user nice system idle iowait irq softirq
+    steal), in clock ticks."""
+    with open("/proc/stat") as fh:
+        return [int(x) for x in fh.readline().split()[1:9]]
+
+
+def steal_share(before: list[int], after: list[int]) -> float:
+    """The share of the machine's CPU time between two cpu_times() that the hypervisor gave to someone else: the
+    tail of a co-hosted loop follows it (docs/safety.md, section 4)."""
+    d = [b - a for a, b in zip(before, after)]
+    return d[7] / sum(d) if sum(d) else 0.0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--vehicles", type=int, default=6)
@@ -147,13 +161,15 @@ def main() -> None:
         for i, (hz, signed) in enumerate(runs):
             work = Path(tmp) / f"case{i}"  # each case its own keys and logs
             work.mkdir()
+            t0 = cpu_times()
             c = run_case(a.vehicles, hz, a.duration, a.policy, work, signed)
+            c["steal_share"] = round(steal_share(t0, cpu_times()), 4)
             cases.append(c)
             print(f"{a.vehicles} vehicles @ {hz:g} Hz, {'signed' if signed else 'UNSIGNED'} bus: state->setpoint "
                   f"p50 {c['p50_ms']:.2f} ms, p99 {c['p99_ms']:.2f} ms, "
                   f"max {c['max_ms']:.2f} ms ({c['samples']} ticks); period {c['interval_mean_ms']:.2f} ms "
                   f"(target {c['period_ms']:.1f}), jitter std {c['jitter_std_ms']:.2f} ms, p99 |dev| "
-                  f"{c['jitter_p99_ms']:.2f} ms", flush=True)
+                  f"{c['jitter_p99_ms']:.2f} ms; CPU stolen by the hypervisor {c['steal_share']:.1%}", flush=True)
     import os
     load = os.getloadavg()
     print(f"machine load average (1, 5, 15 min): {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} on {os.cpu_count()} cores")
@@ -170,7 +186,8 @@ def main() -> None:
                       "safety_filter": "on",  # every swarm-agent runs its separation filter by default ([safety] enabled)
                       "passes": head["p99_ms"] < 5.0, "load_avg_1min": round(load[0], 2),
                       "cpus": os.cpu_count(), "policy": a.policy, "repeats": len(heads),
-                      "p99_ms_per_run": [round(c["p99_ms"], 3) for c in heads], "cases": cases}))
+                      "p99_ms_per_run": [round(c["p99_ms"], 3) for c in heads],
+                      "steal_share_per_run": [c["steal_share"] for c in heads], "cases": cases}))
 
 
 if __name__ == "__main__":

@@ -83,6 +83,7 @@ def test_main_command_scores_plots_and_leaves_nothing_behind(tmp_path):
     for port in doc["ports"]["mavlink_udp"]:
         assert port_free(port, socket.SOCK_DGRAM), port
     assert doc["timing"]["episodes_measured"] == 1 and rec["timing"]["emulated_s"] > 6.0  # 60 steps and the take-off
+    assert 0.0 <= rec["timing"]["setpoint_late_share"] <= 1.0  # the emulator aged the agents' setpoints
 
 
 def test_a_run_the_machine_could_not_keep_up_with_is_flagged(tmp_path):
@@ -115,6 +116,41 @@ def test_a_run_the_machine_could_not_keep_up_with_is_flagged(tmp_path):
     assert doc["episodes"] == 1  # scored all the same
     assert json.loads(stdout.strip().splitlines()[-1])["timing_ok"] is False
     assert "fell behind --speed 2 in 1 of 1 episode(s)" in stderr and "rerun with a lower --speed" in stderr
+
+
+def test_agents_that_answer_late_are_flagged_though_the_emulator_kept_its_clock(tmp_path):
+    """Every agent stopped for 0.2 s of every 0.5 s (a starved machine that still leaves the emulator its clock): the
+    emulator counts the setpoints that answer old states, and the run says its timing was not the flight stack's."""
+    out = tmp_path / "sitl"
+    p = subprocess.Popen(CMD + ["--world", "world1", "--episodes", "1", "--speed", "2", "--episode-steps", "150",
+                                "--no-plots", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        agents: list[int] = []
+        while time.monotonic() < deadline and not agents:
+            logs = list(out.glob("episodes/000_*/agent*.log"))
+            if len(logs) == 2 and all("-> flying" in f.read_text() for f in logs):
+                agents = [k for k in children_of(p.pid) if b"swarm_bridge.cli" in Path(f"/proc/{k}/cmdline").read_bytes()]
+            time.sleep(0.05)
+        assert len(agents) == 2, "swarm never flew"
+        for _ in range(8):
+            for k in agents:
+                os.kill(k, signal.SIGSTOP)
+            time.sleep(0.2)
+            for k in agents:
+                os.kill(k, signal.SIGCONT)
+            time.sleep(0.3)
+        stdout, stderr = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    doc = json.loads((out / "summary.json").read_text())
+    t = doc["timing"]
+    assert t["episodes_behind"] == [] and t["max_slip_share"] <= 0.01, t  # the emulator kept its clock
+    assert t["ok"] is False and t["episodes_agents_late"] == [0] and t["max_setpoint_late_share"] > 0.05, t
+    assert doc["records"][0]["timing"]["setpoint_age_p99_ms"] > 50.0
+    assert json.loads(stdout.strip().splitlines()[-1])["timing_ok"] is False
+    assert "the agents answered late in 1 of 1 episode(s)" in stderr and "rerun with a lower --speed" in stderr
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"swarm-emulator: {one_line(exc)}", file=sys.stderr)
         return 1
     print(json.dumps({"event": "stopped", "emulated_s": round(emu.emu_time, 3), "slipped_s": round(emu.slipped_s, 3),
-                      "counters": emu.counters()}), file=sys.stderr, flush=True)
+                      "setpoint_age": emu.setpoint_ages.summary(), "counters": emu.counters()}), file=sys.stderr, flush=True)
     return 0
 
 

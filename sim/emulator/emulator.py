@@ -27,6 +27,7 @@ from sim.emulator.modes import flavour as get_flavour
 from sim.emulator.params import default_params
 from sim.emulator.missions import MissionStore
 from sim.emulator.services import ftp_decline, param_request_list, param_request_read, param_set, ping, timesync
+from sim.emulator.setpoint_age import SetpointAges
 from sim.emulator.setpoints import SetpointRejected, decode_setpoint
 from sim.emulator.signing import SigningPolicy, key_for
 from sim.emulator.spawning import swarm_spawn
@@ -261,6 +262,7 @@ class Emulator:
         # the GPS time of every vehicle: UNIX time at boot plus the emulated clock (so it runs at the emulator's speed)
         self.utc_epoch_us = int(time.time() * 1e6)
         self.slipped_s = 0.0
+        self.setpoint_ages = SetpointAges()  # whether the agents answered in time (sim.emulator.setpoint_age)
         rates = dict(DEFAULT_RATES)
         rates.update({name: cfg.telemetry_hz for name in FAST_STREAMS})
         rates.update(cfg.rates)
@@ -497,6 +499,7 @@ class Emulator:
             return
         veh.note_setpoint(self._clamp(veh, sp))
         veh.receive_setpoint(sp, float(v), time.monotonic())
+        self.setpoint_ages.add(int(round(self.emu_time * 1000)), int(m.time_boot_ms))
 
     def _clamp(self, veh: Vehicle, sp) -> str | None:
         """How the airframe will fly `sp` other than asked (None: as asked); clamps a target below the ground."""

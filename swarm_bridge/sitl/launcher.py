@@ -77,11 +77,19 @@ def link_protocol(config_file: Path | None) -> str:
 # flight stack's: it re-anchors its clock only when it falls 0.25 s behind (sim.emulator.emulator.SLIP_AFTER_S), so a
 # healthy run drops none, while a starved one (two trainings on a 2-core machine at --speed 3) dropped 40-80%
 SLIP_LIMIT_SHARE = 0.01
+# (decision) the share of an episode's setpoints that may reach the vehicle late (sim.emulator.setpoint_age: older
+# than half a control period) before the agents no longer count as keeping up. The emulator can keep its clock
+# while the agents starve: on a 2-core machine losing a third of its CPU to the hypervisor, --speed 2 kept the
+# emulator's clock and still cost vehicle collisions with the filter on, which --speed 1 on the same machine flew
+# without (docs/emulator.md, "Keeping up")
+SETPOINT_LATE_LIMIT_SHARE = 0.02
 
 
 def emulator_timing(log_path: Path, speed: float) -> dict[str, float] | None:
     """The emulator's own account of its clock, from the "stopped" line it writes at exit: emulated seconds, wall
-    seconds it dropped because it fell behind (`slipped_s`) and their share of its wall time. None without one."""
+    seconds it dropped because it fell behind (`slipped_s`) and their share of its wall time, and how late the
+    agents' setpoints reached it (`setpoint_late_share`, `setpoint_age_p99_ms`; sim.emulator.setpoint_age). None
+    without one."""
     try:
         lines = log_path.read_text(errors="replace").splitlines()
     except OSError:
@@ -94,7 +102,12 @@ def emulator_timing(log_path: Path, speed: float) -> dict[str, float] | None:
             except (ValueError, KeyError, TypeError):
                 return None
             wall = emulated / speed + slipped
-            return {"emulated_s": emulated, "slipped_s": slipped, "slip_share": slipped / wall if wall > 0 else 0.0}
+            out = {"emulated_s": emulated, "slipped_s": slipped, "slip_share": slipped / wall if wall > 0 else 0.0}
+            age = ev.get("setpoint_age")
+            if isinstance(age, dict) and age.get("count"):
+                out["setpoint_late_share"] = float(age["late_share"])
+                out["setpoint_age_p99_ms"] = age.get("p99_ms")
+            return out
     return None
 
 
@@ -423,6 +436,11 @@ class SitlRun:
                   f"of {len(results)} episode(s) (the emulator dropped up to {t['max_slip_share']:.0%} of its wall "
                   "time), so the agents did not fly on the flight stack's timing; rerun with a lower --speed or on a "
                   "quieter machine", file=sys.stderr, flush=True)
+        if t["episodes_agents_late"]:
+            print(f"swarm-sitl: warning: the agents answered late in {len(t['episodes_agents_late'])} of {len(results)} "
+                  f"episode(s) (up to {t['max_setpoint_late_share']:.0%} of the setpoints reached the vehicle more than "
+                  "half a control period after the state they answer), so the vehicles flew stale actions the "
+                  "simulator never does; rerun with a lower --speed or on a quieter machine", file=sys.stderr, flush=True)
         if t["episodes_unmeasured"]:
             print(f"swarm-sitl: warning: no clock account from the emulator for {len(t['episodes_unmeasured'])} of "
                   f"{len(results)} episode(s) (it never started, or did not stop cleanly): their timing is unknown",
@@ -439,13 +457,20 @@ class SitlRun:
         counts = {k: sum(r.safety.get(k, 0) for r in results) for k in ("ticks", "interventions", "infeasible")}
         doc["safety"] = {"enabled": o.safety == "on", **counts, "params": asdict(o.safety_params),
                          "intervention_rate": counts["interventions"] / counts["ticks"] if counts["ticks"] else 0.0}
-        shares = [r.timing["slip_share"] for r in results if r.timing is not None]
-        late = [r.index for r in results if r.timing is not None and r.timing["slip_share"] > SLIP_LIMIT_SHARE]
+        timed = [r for r in results if r.timing is not None]
+        shares = [r.timing["slip_share"] for r in timed]
+        late = [r.index for r in timed if r.timing["slip_share"] > SLIP_LIMIT_SHARE]
+        sp_shares = [r.timing.get("setpoint_late_share", 0.0) for r in timed]
+        agents_late = [r.index for r in timed if r.timing.get("setpoint_late_share", 0.0) > SETPOINT_LATE_LIMIT_SHARE]
         unmeasured = [r.index for r in results if r.timing is None]
-        # ok only when every episode, failed ones included, has the emulator's account and none fell behind
+        # ok only when every episode, failed ones included, has the emulator's account, none fell behind and in none
+        # did the agents answer late
         doc["timing"] = {"slip_limit_share": SLIP_LIMIT_SHARE, "max_slip_share": max(shares, default=None),
+                         "setpoint_late_limit_share": SETPOINT_LATE_LIMIT_SHARE,
+                         "max_setpoint_late_share": max(sp_shares, default=None),
                          "episodes_measured": len(shares), "episodes_unmeasured": unmeasured, "episodes_behind": late,
-                         "ok": bool(shares) and not late and not unmeasured}
+                         "episodes_agents_late": agents_late,
+                         "ok": bool(shares) and not late and not agents_late and not unmeasured}
         doc.update({"world": self.world.name, "seed": o.seed, "policy": str(o.policy), "profile": self.manifest.profile,
                     "speed": o.speed, "flavour": o.flavour, "setpoint": o.setpoint, "tracking_tau": o.tracking_tau, "mode": "sitl",
                     "airframe": o.airframe, "dynamics": list(o.dynamics),
