@@ -86,29 +86,38 @@ def test_main_command_scores_plots_and_leaves_nothing_behind(tmp_path):
     assert 0.0 <= rec["timing"]["setpoint_late_share"] <= 1.0  # the emulator aged the agents' setpoints
 
 
-def test_a_run_the_machine_could_not_keep_up_with_is_flagged(tmp_path):
-    """The emulator stopped for 1.5 s mid-flight (what a starved machine does to it): the run still scores, and says
-    in its summary, its last line and on stderr that its timing was not the flight stack's."""
+def fly_with_a_fault(tmp_path: Path, fault, steps: int) -> tuple[dict, str, str]:
+    """One world1 episode at --speed 2; once both agents fly, fault(children) is called with the launcher's live
+    children as {pid: cmdline}; returns the summary, stdout and stderr once the run has ended."""
     out = tmp_path / "sitl"
-    p = subprocess.Popen(CMD + ["--world", "world1", "--episodes", "1", "--speed", "2", "--episode-steps", "120",
+    p = subprocess.Popen(CMD + ["--world", "world1", "--episodes", "1", "--speed", "2", "--episode-steps", str(steps),
                                 "--no-plots", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60
-        emulator = None
-        while time.monotonic() < deadline and emulator is None:
+        while True:
             logs = list(out.glob("episodes/000_*/agent*.log"))
-            if any("-> flying" in f.read_text() for f in logs):
-                emulator = next(k for k in children_of(p.pid) if b"sim.emulator.cli" in Path(f"/proc/{k}/cmdline").read_bytes())
-            time.sleep(0.1)
-        assert emulator is not None, "swarm never flew"
-        os.kill(emulator, signal.SIGSTOP)
-        time.sleep(1.5)
-        os.kill(emulator, signal.SIGCONT)
+            if len(logs) == 2 and all("-> flying" in f.read_text() for f in logs):
+                break
+            assert time.monotonic() < deadline, "swarm never flew"
+            time.sleep(0.05)
+        fault({k: Path(f"/proc/{k}/cmdline").read_bytes() for k in children_of(p.pid)})
         stdout, stderr = p.communicate(timeout=120)
     finally:
         if p.poll() is None:
             p.kill()
-    doc = json.loads((out / "summary.json").read_text())
+    return json.loads((out / "summary.json").read_text()), stdout, stderr
+
+
+def test_a_run_the_machine_could_not_keep_up_with_is_flagged(tmp_path):
+    """The emulator stopped for 1.5 s mid-flight (what a starved machine does to it): the run still scores, and says
+    in its summary, its last line and on stderr that its timing was not the flight stack's."""
+    def stall_the_emulator(children: dict[int, bytes]) -> None:
+        emulator = next(k for k, cmd in children.items() if b"sim.emulator.cli" in cmd)
+        os.kill(emulator, signal.SIGSTOP)
+        time.sleep(1.5)
+        os.kill(emulator, signal.SIGCONT)
+
+    doc, stdout, stderr = fly_with_a_fault(tmp_path, stall_the_emulator, 120)
     t = doc["timing"]
     assert t["ok"] is False and t["episodes_behind"] == [0] and t["max_slip_share"] > 0.05, t
     assert t["episodes_measured"] == 1 and t["episodes_unmeasured"] == []
@@ -121,18 +130,9 @@ def test_a_run_the_machine_could_not_keep_up_with_is_flagged(tmp_path):
 def test_agents_that_answer_late_are_flagged_though_the_emulator_kept_its_clock(tmp_path):
     """Every agent stopped for 0.2 s of every 0.5 s (a starved machine that still leaves the emulator its clock): the
     emulator counts the setpoints that answer old states, and the run says its timing was not the flight stack's."""
-    out = tmp_path / "sitl"
-    p = subprocess.Popen(CMD + ["--world", "world1", "--episodes", "1", "--speed", "2", "--episode-steps", "150",
-                                "--no-plots", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 60
-        agents: list[int] = []
-        while time.monotonic() < deadline and not agents:
-            logs = list(out.glob("episodes/000_*/agent*.log"))
-            if len(logs) == 2 and all("-> flying" in f.read_text() for f in logs):
-                agents = [k for k in children_of(p.pid) if b"swarm_bridge.cli" in Path(f"/proc/{k}/cmdline").read_bytes()]
-            time.sleep(0.05)
-        assert len(agents) == 2, "swarm never flew"
+    def starve_the_agents(children: dict[int, bytes]) -> None:
+        agents = [k for k, cmd in children.items() if b"swarm_bridge.cli" in cmd]
+        assert len(agents) == 2, children
         for _ in range(8):
             for k in agents:
                 os.kill(k, signal.SIGSTOP)
@@ -140,11 +140,8 @@ def test_agents_that_answer_late_are_flagged_though_the_emulator_kept_its_clock(
             for k in agents:
                 os.kill(k, signal.SIGCONT)
             time.sleep(0.3)
-        stdout, stderr = p.communicate(timeout=120)
-    finally:
-        if p.poll() is None:
-            p.kill()
-    doc = json.loads((out / "summary.json").read_text())
+
+    doc, stdout, stderr = fly_with_a_fault(tmp_path, starve_the_agents, 150)
     t = doc["timing"]
     assert t["episodes_behind"] == [] and t["max_slip_share"] <= 0.01, t  # the emulator kept its clock
     assert t["ok"] is False and t["episodes_agents_late"] == [0] and t["max_setpoint_late_share"] > 0.05, t
