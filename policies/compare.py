@@ -152,13 +152,19 @@ def aggregate(results: dict[str, dict[str, dict[str, dict]]]) -> dict[str, dict[
         for w, per_seed in per_world.items():
             out[m][w] = {}
             for key in METRICS:
-                v = np.array([s[key] for s in per_seed.values()], dtype=np.float64)
-                n = len(v)
-                std = float(v.std(ddof=1)) if n > 1 else 0.0
-                half = t95(n - 1) * std / math.sqrt(n) if n > 1 else None
-                out[m][w][key] = {"mean": float(v.mean()), "std": std, "n": n,
-                                  "ci95": None if half is None else [float(v.mean() - half), float(v.mean() + half)]}
+                out[m][w][key] = across_seeds([s[key] for s in per_seed.values()])
     return out
+
+
+def across_seeds(values) -> dict[str, Any]:
+    """Mean, standard deviation (ddof 1; 0.0 for one value), n and the 95% t interval (None for n < 2) of per-seed
+    figures."""
+    v = np.asarray(values, dtype=np.float64)
+    n = len(v)
+    std = float(v.std(ddof=1)) if n > 1 else 0.0
+    half = t95(n - 1) * std / math.sqrt(n) if n > 1 else None
+    return {"mean": float(v.mean()), "std": std, "n": n,
+            "ci95": None if half is None else [float(v.mean() - half), float(v.mean() + half)]}
 
 
 # -- training curves ---------------------------------------------------------------------------

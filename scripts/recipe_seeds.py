@@ -17,9 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from policies.compare import t95
+from policies.compare import across_seeds
 from policies.evaluate import evaluate, load_policy
 from swarm_bridge.safety import SafetyParams
 
@@ -60,13 +58,9 @@ def run_facts(run: Path) -> dict:
 
 
 def spread(values: list[float]) -> dict:
-    """Mean, standard deviation (ddof 1) and 95% t interval of per-run figures."""
-    x = np.asarray(values, float)
-    if x.size < 2:
-        return {"mean": float(x.mean()), "std": None, "ci95": None, "n": int(x.size)}
-    sd = float(x.std(ddof=1))
-    h = t95(x.size - 1) * sd / np.sqrt(x.size)
-    return {"mean": float(x.mean()), "std": sd, "ci95": [float(x.mean() - h), float(x.mean() + h)], "n": int(x.size)}
+    """Mean, standard deviation (ddof 1; None for one run) and 95% t interval of per-run figures."""
+    s = across_seeds(values)
+    return s | {"std": None} if s["n"] < 2 else s
 
 
 def markdown(doc: dict) -> str:

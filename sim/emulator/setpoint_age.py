@@ -51,7 +51,6 @@ class SetpointAges:
         """count, p50 / p99 / max (ms, to the 5 ms bin), late (older than LATE_MS) and its share, unmatched."""
         n = int(self.counts.sum())
         nz = np.flatnonzero(self.counts)
-        late = self.late
         return {"count": n, "p50_ms": self._quantile(0.5), "p99_ms": self._quantile(0.99),
-                "max_ms": float(nz[-1] * _BIN_MS) if nz.size else None, "late_ms": LATE_MS, "late": late,
-                "late_share": late / n if n else 0.0, "unmatched": self.unmatched}
+                "max_ms": float(nz[-1] * _BIN_MS) if nz.size else None, "late_ms": LATE_MS, "late": self.late,
+                "late_share": self.late / n if n else 0.0, "unmatched": self.unmatched}

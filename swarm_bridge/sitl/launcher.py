@@ -461,7 +461,7 @@ class SitlRun:
         shares = [r.timing["slip_share"] for r in timed]
         late = [r.index for r in timed if r.timing["slip_share"] > SLIP_LIMIT_SHARE]
         sp_shares = [r.timing.get("setpoint_late_share", 0.0) for r in timed]
-        agents_late = [r.index for r in timed if r.timing.get("setpoint_late_share", 0.0) > SETPOINT_LATE_LIMIT_SHARE]
+        agents_late = [r.index for r, s in zip(timed, sp_shares) if s > SETPOINT_LATE_LIMIT_SHARE]
         unmeasured = [r.index for r in results if r.timing is None]
         # ok only when every episode, failed ones included, has the emulator's account, none fell behind and in none
         # did the agents answer late
