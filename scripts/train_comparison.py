@@ -55,7 +55,8 @@ class Job:
     sealed: Path
     budget: int
     updates: int = 0
-    rate: float = 0.0
+    rate: float = 0.0  # swarm-train's last reported rate (its last log period)
+    first: tuple[float, int] | None = None  # (monotonic time, updates) of this launch's first progress line
     ended_at: int | None = None  # updates in swarm-train's "budget reached" line
     status: str = "waiting"  # waiting, running, sealed, stopped, failed
     log_tail: list[str] = field(default_factory=list)
@@ -146,6 +147,7 @@ class Queue:
                 job.log_tail = (job.log_tail + [line.rstrip()])[-5:]
                 if m := PROGRESS.search(line):
                     job.updates, job.rate = int(m.group(1)), float(m.group(2))
+                    job.first = job.first or (time.monotonic(), job.updates)
                 if m := BUDGET_REACHED.search(line):
                     job.ended_at = job.updates = int(m.group(1))
             rc = child.wait()
@@ -185,9 +187,16 @@ class Queue:
             running = [j for j in self.jobs if j.status == "running"]
             counts = {s: sum(j.status == s for j in self.jobs) for s in ("sealed", "running", "waiting", "failed")}
         for j in running:
-            eta = f"ETA {(j.budget - j.updates) / j.rate / 3600:.1f} h" if j.rate > 0 else "ETA not yet known"
-            self.say(f"{j.name}: {j.updates}/{j.budget} updates ({j.rate:.1f}/s), {eta}")
+            self.say(f"{j.name}: {j.updates}/{j.budget} updates (now {j.rate:.1f}/s), {self._eta(j)}")
         self.say(", ".join(f"{n} {s}" for s, n in counts.items()) + f"; {(time.monotonic() - self.t0) / 3600:.2f} h so far")
+
+    @staticmethod
+    def _eta(job: Job) -> str:
+        """From the mean rate since this launch's first progress line (the last period's rate swings with the load)."""
+        if job.first is None or time.monotonic() - job.first[0] < 60 or job.updates <= job.first[1]:
+            return "ETA not yet known"
+        mean = (job.updates - job.first[1]) / (time.monotonic() - job.first[0])
+        return f"mean {mean:.1f}/s since launch, ETA {(job.budget - job.updates) / mean / 3600:.1f} h"
 
     def run(self) -> int:
         todo = [j for j in self.jobs if j.status == "waiting"]
