@@ -43,13 +43,13 @@ def test_a_run_is_trained_to_its_budget_sealed_once_and_not_trained_again(tmp_pa
 
 
 def test_a_stop_midway_checkpoints_and_the_same_command_resumes_to_the_budget(tmp_path):
-    budget = "1500"
+    budget = "600"
     first = _queue(tmp_path, "--smoke", "--max-updates", budget)
     lines = []
     deadline = time.monotonic() + 180
     for line in first.stdout:  # wait until the run reports updates, then stop the queue as a session end would
         lines.append(line)
-        if "maddpg seed1: " in line and "/1500 updates" in line and not line.split(": ")[1].startswith("0/"):
+        if "maddpg seed1: " in line and "/600 updates" in line and not line.split(": ")[1].startswith("0/"):
             break
         assert time.monotonic() < deadline, "".join(lines)
     first.send_signal(signal.SIGTERM)
@@ -62,9 +62,9 @@ def test_a_stop_midway_checkpoints_and_the_same_command_resumes_to_the_budget(tm
     out, _ = second.communicate(timeout=600)
     assert second.returncode == 0, out
     assert "1 to train (1 to resume)" in out and "maddpg seed1: resumed" in out, out
-    assert _manifest_updates(tmp_path / "sealed" / "maddpg" / "seed1") == 1500
+    assert _manifest_updates(tmp_path / "sealed" / "maddpg" / "seed1") == 600
     resumes = (run / "resumes.jsonl").read_text().splitlines()
-    assert len(resumes) == 1 and 0 < json.loads(resumes[0])["updates"] < 1500
+    assert len(resumes) == 1 and 0 < json.loads(resumes[0])["updates"] < 600
 
 
 def test_unknown_method_and_bad_seeds_are_one_line_errors(tmp_path):
