@@ -94,7 +94,7 @@ class Queue:
 
     def __init__(self, jobs: list[Job], lanes: int, extra: list[str], report_every_s: float) -> None:
         self.jobs, self.lanes, self.extra, self.report_every_s = jobs, lanes, extra, report_every_s
-        self.lock = threading.Lock()
+        self.lock = threading.RLock()  # re-entrant: the SIGTERM handler runs on the main thread, which may hold it
         self.children: dict[str, subprocess.Popen] = {}
         self.stopping = False
         self.t0 = time.monotonic()
