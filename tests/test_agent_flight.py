@@ -127,7 +127,7 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
         await asyncio.sleep(0.013)
     acts = seen[-1]
     assert emu.episode.finished or matches >= 2, (acts, flown)
-    assert running and span_s >= 3.0 and ticks_at >= 10
+    assert running and span_s >= 3.0 and ticks_at >= 10, (running, span_s, ticks_at, emu.episode.outcome)
     # the tick follows the vehicle clock: rate_hz ticks per second of the leader's own clock (time_boot_ms as it has
     # read it), over 2 s of it; against the emulator's episode clock instead, a busy process that has not yet read
     # its last few hundred milliseconds of telemetry would look like one that ticks slowly
