@@ -25,6 +25,9 @@ CLASSIC = ("rrtstar", "apf")
 METHODS = LEARNED + CLASSIC
 SINGLE_WORLD = ("amasac", "masac", "maddpg")  # trained on one world: no curriculum, no stage change
 MLP_METHODS = ("masac", "maddpg")
+# the comparison's config of each learned method, configs/train/<name>.toml (docs/methods.md)
+COMPARISON_CONFIGS = {"acmasac": "acmasac_budget", "cmasac": "cmasac", "amasac": "amasac", "masac": "masac",
+                      "maddpg": "maddpg"}
 LABELS = {"acmasac": "AC-MASAC", "cmasac": "C-MASAC", "amasac": "A-MASAC", "masac": "MASAC", "maddpg": "MADDPG",
           "rrtstar": "RRT*", "apf": "APF"}
 

@@ -32,12 +32,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from policies.methods import LEARNED  # noqa: E402
+from policies.methods import COMPARISON_CONFIGS, LEARNED  # noqa: E402
 from policies.train_config import load_train_config  # noqa: E402
 from sim.config_schema import ConfigError  # noqa: E402
 
-CONFIGS = {"acmasac": "acmasac_budget.toml", "cmasac": "cmasac.toml", "amasac": "amasac.toml",
-           "masac": "masac.toml", "maddpg": "maddpg.toml"}  # the comparison's config of each method (docs/methods.md)
 PROGRESS = re.compile(r"updates (\d+) \(([\d.]+)/s\)")  # swarm-train's progress line
 BUDGET_REACHED = re.compile(r"budget reached \([\d.]+ min, (\d+) updates\)")
 
@@ -70,18 +68,24 @@ class Job:
         return (self.folder / "checkpoint.pt").exists()
 
 
+def config_path(method: str) -> Path:
+    return ROOT / "configs" / "train" / f"{COMPARISON_CONFIGS[method]}.toml"
+
+
 def plan(methods: list[str], seeds: list[int], runs: Path, sealed: Path, budget: int | None) -> list[Job]:
     """Every (method, seed) not sealed yet: half-done runs first, then seed by seed (one of each method first)."""
+    budgets = {}
+    for method in methods:
+        if method not in COMPARISON_CONFIGS:
+            raise PlanError(f"--methods: {method!r} is not a learned method (one of {', '.join(LEARNED)})")
+        try:
+            budgets[method] = budget or load_train_config(config_path(method)).run.max_updates
+        except ConfigError as exc:
+            raise PlanError(str(exc)) from exc
     jobs = []
     for seed in seeds:
         for method in methods:
-            if method not in CONFIGS:
-                raise PlanError(f"--methods: {method!r} is not a learned method (one of {', '.join(LEARNED)})")
-            try:
-                cfg_budget = load_train_config(ROOT / "configs" / "train" / CONFIGS[method]).run.max_updates
-            except ConfigError as exc:
-                raise PlanError(str(exc)) from exc
-            job = Job(method, seed, runs / method / f"seed{seed}", sealed / method / f"seed{seed}", budget or cfg_budget)
+            job = Job(method, seed, runs / method / f"seed{seed}", sealed / method / f"seed{seed}", budgets[method])
             if (job.sealed / "policy").exists():
                 job.status = "sealed"
             jobs.append(job)
@@ -125,7 +129,7 @@ class Queue:
         if job.started:
             cmd += ["--resume"]
         else:
-            cmd += ["--config", str(ROOT / "configs" / "train" / CONFIGS[job.method]), "--seed", str(job.seed)]
+            cmd += ["--config", str(config_path(job.method)), "--seed", str(job.seed)]
         return cmd + ["--max-updates", str(job.budget)] + self.extra
 
     def _run(self, job: Job) -> None:

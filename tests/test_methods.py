@@ -20,7 +20,7 @@ from policies.classic import RRTStarPursuit, assign_slots, classic_policy, forma
 from policies.compare_claims import judge_claims
 from policies.evaluate import evaluate, main as eval_main
 from policies.export import export_policy
-from policies.methods import LEARNED, build_learner, learner_from_state
+from policies.methods import COMPARISON_CONFIGS, LEARNED, build_learner, learner_from_state
 from policies.mlp_learners import MADDPG, MASAC, MLPFollowerActor, MLPLeaderActor
 from policies.networks import AttentionBlock, TwinAttention
 from policies.pooling import MeanPoolBlock, TwinMeanPool
@@ -33,7 +33,7 @@ from sim.worlds import ConfigError
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs" / "train"
-COMPARISON = {"acmasac": "acmasac_budget", "cmasac": "cmasac", "amasac": "amasac", "masac": "masac", "maddpg": "maddpg"}
+COMPARISON = COMPARISON_CONFIGS
 UPDATES = {"acmasac": 12, "cmasac": 12, "amasac": 12, "masac": 12, "maddpg": 12}
 
 
