@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
+import hashlib
 import json
 import math
 import sys
@@ -104,11 +106,40 @@ def _run_facts(folder: Path, seed: str) -> tuple[dict, dict, int | None]:
 
 
 # -- evaluation --------------------------------------------------------------------------------
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def scorer_digest() -> str:
+    """One digest of the code an evaluation's figures come from: the simulator package's modules (the world, its
+    rules, the scorer, the ONNX runtime), policies/evaluate.py, the classic controllers and the torch networks a
+    checkpoint is flown with. A cached evaluation made by other code is not reused."""
+    root = Path(__file__).resolve().parent.parent
+    files = sorted((root / "sim").glob("*.py")) + [root / "policies" / n for n in (
+        "evaluate.py", "classic.py", "rrtstar.py", "networks.py", "pooling.py", "features.py")]
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()
+
+
 def _cache_key(record: dict, world: str, episodes: int, seed: int) -> dict:
+    """What an evaluation's result depends on, by content rather than by file times, so that a cache committed
+    beside the results (results/compare/partial/evals) is reused on a fresh clone: the policy (a sealed policy's
+    manifest digest, which covers its graphs' sha256; a checkpoint's sha256), the world file, the scorer's code,
+    the episodes and the evaluation seed."""
+    from sim.worlds import world_path
+
     p = Path(record["policy"])
-    target = p / "manifest.json" if p.is_dir() else p
-    mtime = target.stat().st_mtime if target.exists() else None
-    return {"policy": record["policy"], "mtime": mtime, "world": world, "episodes": episodes, "eval_seed": seed}
+    if (p / "manifest.json").is_file():
+        policy = json.loads((p / "manifest.json").read_text()).get("digest", {}).get("sha256") or _sha256(p / "manifest.json")
+    elif p.is_file():
+        policy = _sha256(p)
+    else:
+        policy = record["policy"]  # a classic controller: its code is in the scorer digest
+    return {"policy": policy, "world": world, "world_sha256": _sha256(world_path(world)), "scorer": scorer_digest(),
+            "episodes": episodes, "eval_seed": seed}
 
 
 def evaluate_all(methods: list[str], runs_found: dict[str, dict[str, dict]], worlds: list[str], episodes: int, seed: int,

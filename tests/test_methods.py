@@ -319,6 +319,31 @@ def test_compare_writes_json_figures_table_and_claims(runs, tmp_path):
     assert len(list((out / "evals").glob("*.json"))) == (len(methods) + 1) * 2
 
 
+def test_compare_reuses_an_evaluation_by_content_not_by_file_times(runs, tmp_path, capsys):
+    """The evals/ cache is keyed by what a result depends on: the policy's bytes, the world file's, the scorer's
+    code, episodes and seed. A new file time (a fresh clone) reuses it; a changed world file is evaluated again."""
+    import os
+    import shutil
+
+    base, _ = runs
+    world = tmp_path / "wt.toml"
+    shutil.copy(Path(__file__).resolve().parent.parent / "configs" / "worlds" / "world1.toml", world)
+    args = ["--methods", "masac,apf", "--worlds", str(world), "--episodes", "1", "--runs", str(base),
+            "--out", str(tmp_path / "cmp")]
+
+    def evaluated() -> int:
+        assert compare.main(args) == 0
+        return capsys.readouterr().out.count("[compare] ")
+
+    assert evaluated() == 3  # masac seeds 1 and 2, apf
+    ckpt = base / "masac" / "seed1" / "checkpoint.pt"
+    os.utime(ckpt, (ckpt.stat().st_atime, ckpt.stat().st_mtime + 3600))  # same bytes, another time
+    os.utime(world, (world.stat().st_atime, world.stat().st_mtime + 3600))
+    assert evaluated() == 0
+    world.write_text(world.read_text() + "\n# an edit\n")
+    assert evaluated() == 3
+
+
 def test_compare_refuses_a_run_of_another_method_or_an_unfinished_one(runs, tmp_path, capsys):
     base, _ = runs
     (tmp_path / "masac").mkdir()
