@@ -37,6 +37,14 @@ def _verdict(held: bool | None) -> str:
     return {True: "held", False: "not held", None: "not judged"}[held]
 
 
+def _seeds(agg: dict, worlds: list[str], *methods: str) -> str:
+    """How many training seeds a judgement rests on, e.g. "on 1 training seed of AC-MASAC and 3 of C-MASAC"."""
+    parts = [f"{agg[m][worlds[0]]['sr']['n']} of {LABELS[m]}" for m in methods]
+    n0 = agg[methods[0]][worlds[0]]["sr"]["n"]
+    parts[0] = f"{n0} training seed{'s' if n0 != 1 else ''} of {LABELS[methods[0]]}"
+    return "on " + " and ".join(parts)
+
+
 def _claim_1(agg: dict, worlds: list[str]) -> dict[str, Any]:
     text = "AC-MASAC has the highest SR on every world"
     others = [m for m in agg if m != "acmasac"]
@@ -52,7 +60,8 @@ def _claim_1(agg: dict, worlds: list[str]) -> dict[str, Any]:
         rel = "=" if np.isclose(ac, bv) else (">" if ac > bv else "<")
         parts.append(f"{w} {ac:.2f} {rel} {bv:.2f} ({LABELS[best]})")
     return {"id": 1, "claim": text, "held": bool(held), "numbers": per_world,
-            "text": f"{text}: {_verdict(bool(held))}. SR of AC-MASAC against the best other method: " + "; ".join(parts) + "."}
+            "text": f"{text}: {_verdict(bool(held))} ({_seeds(agg, worlds, 'acmasac')}). SR of AC-MASAC against the best "
+                    "other method: " + "; ".join(parts) + "."}
 
 
 def _claim_2(agg: dict, worlds: list[str]) -> dict[str, Any]:
@@ -69,7 +78,8 @@ def _claim_2(agg: dict, worlds: list[str]) -> dict[str, Any]:
     mean_rel, mean_pts = float(np.mean(rel)), float(np.mean(pts))
     held = bool(mean_rel > CLAIM_2_EXCESS)
     return {"id": 2, "claim": text, "held": held, "numbers": {"per_world": per_world, "mean_relative": mean_rel, "mean_points": mean_pts},
-            "text": f"{text}: {_verdict(held)}. Mean over the worlds of FKR_AC / FKR_C - 1 = {mean_rel:+.1%} "
+            "text": f"{text}: {_verdict(held)} ({_seeds(agg, worlds, 'acmasac', 'cmasac')}). Mean over the worlds of "
+                    f"FKR_AC / FKR_C - 1 = {mean_rel:+.1%} "
                     f"({mean_pts:+.3f} in FKR points); per world " +
                     "; ".join(f"{w} {d['acmasac']:.2f} vs {d['cmasac']:.2f}" for w, d in per_world.items()) + "."}
 
@@ -161,5 +171,10 @@ def markdown_report(doc: dict) -> str:
                              f"{r['wall_minutes']} | {r['stage']} |")
     if not doc["budgets"]["equal"]:
         lines += ["", f"Budgets differ between runs: {doc['budgets']['distinct_max_updates_and_transitions']}."]
+    few = [f"{LABELS[m]} ({per_world[worlds[0]]['sr']['n']})" for m, per_world in agg.items()
+           if doc["runs"][m].get("-") is None and per_world[worlds[0]]["sr"]["n"] < 3]
+    if few:
+        lines += ["", "Fewer than three training seeds so far: " + ", ".join(few) + ". With one seed a figure is one run's, "
+                  "with no spread across seeds; a claim that rests on it can change as seeds are added."]
     lines += ["", "**The paper's claims**", "", " ".join(f"({c['id']}) {c['text']}" for c in doc["claims"]), ""]
     return "\n".join(lines)

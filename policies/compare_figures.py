@@ -53,7 +53,8 @@ def plot_metrics_bars(doc: dict, path: str | Path) -> Path:
         if key != "smt":
             ax.set_ylim(0, 1.05)
         ax.grid(axis="y", alpha=0.3)
-    axes[0].legend(fontsize=7, ncol=min(len(methods), 4), loc="lower left")
+    # above the panels, not inside one: inside, it covered the first world's bars
+    axes[0].legend(fontsize=7, ncol=min(len(methods), 4), loc="lower center", bbox_to_anchor=(0.5, 1.0), frameon=False)
     axes[-1].set_xticks(x, worlds)
     st = doc["settings"]
     return _save(fig, path, f"{st['episodes']} episodes per world, evaluation seed {st['eval_seed']}: mean across training "

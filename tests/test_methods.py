@@ -315,6 +315,7 @@ def test_compare_writes_json_figures_table_and_claims(runs, tmp_path):
         assert (out / name).stat().st_size > 10_000, name
     md = (out / "compare.md").read_text()
     assert "| MADDPG |" in md and "The paper's claims" in md and "(4) RRT*" in md
+    assert "Fewer than three training seeds so far: " in md and "MASAC (2)" in md
     # one cached evaluation per method, seed and world
     assert len(list((out / "evals").glob("*.json"))) == (len(methods) + 1) * 2
 
@@ -404,3 +405,10 @@ def test_claims_follow_the_numbers():
     assert [x["held"] for x in c] == [False, False, False, False]
     assert "world2 0.95 < 0.99 (C-MASAC)" in c[0]["text"]
     assert judge_claims(_doc({"acmasac": good["acmasac"]}, w))[1]["held"] is None  # no C-MASAC: not judged
+    assert "(on 3 training seeds of AC-MASAC and 3 of C-MASAC)" in c[1]["text"]  # what a judgement rests on is said
+    one = _doc(good, w, runs)
+    for m in ("acmasac", "cmasac"):
+        for x in w:
+            for k in one["aggregate"][m][x].values():
+                k["n"] = 1
+    assert "(on 1 training seed of AC-MASAC)" in judge_claims(one)[0]["text"]
