@@ -8,8 +8,10 @@ How each claim is decided (docs/methods.md, How the claims are judged), always o
    (the difference in points is reported too).
 3. "final training reward about 82% above A-MASAC": the final reward of a run is its mean team
    return over the last 10% of its training episodes (at least 20); the excess is
-   (R_AC - R_A) / |R_A|, held when it is at least half the claimed 82% (>= 41%). Only comparable
-   when both runs ended on the same world; otherwise not judged.
+   (R_AC - R_A) / |R_A|, held when it is at least half the claimed 82% (>= 41%). Comparable only
+   when both methods' last training episodes were on the same world; otherwise the same excess is
+   judged on each final policy's mean team return on the comparison's last world (world5, the same
+   evaluation episodes for both), and the text says so.
 4. "RRT* has the worst SMT and near-zero FKR": the paper counts a higher SMT as better (it reports
    AC-MASAC's "superior SR and SMT"; SMT = SR x mean episode length), so worst = the lowest SMT of
    all methods on every world; near-zero = FKR <= 0.05 averaged over the worlds. Held when both are.
@@ -94,6 +96,17 @@ def _final_rewards(doc: dict, m: str) -> tuple[list[float], set[str]]:
     return vals, worlds
 
 
+def _eval_team_returns(doc: dict, m: str, world: str) -> list[float]:
+    """Each seed's mean team return per episode (return_total) of its final policy on `world`'s evaluation."""
+    per_seed = doc.get("results", {}).get(m, {}).get(world, {})
+    vals = [r.get("return_total", {}).get("mean") for r in per_seed.values()]
+    return [float(v) for v in vals if v is not None and np.isfinite(v)]
+
+
+def _excess(r_ac: float, r_a: float) -> float:
+    return (r_ac - r_a) / abs(r_a) if r_a != 0 else float("inf")
+
+
 def _claim_3(doc: dict) -> dict[str, Any]:
     text = "AC-MASAC's final training reward is about 82% above A-MASAC's"
     ac, w_ac = _final_rewards(doc, "acmasac")
@@ -103,17 +116,33 @@ def _claim_3(doc: dict) -> dict[str, Any]:
     r_ac, r_a = float(np.mean(ac)), float(np.mean(a))
     numbers = {"acmasac_final_return": r_ac, "amasac_final_return": r_a, "acmasac_per_seed": ac, "amasac_per_seed": a,
                "acmasac_worlds": sorted(w_ac), "amasac_worlds": sorted(w_a)}
-    if w_ac != w_a:
+    if w_ac == w_a:
+        excess = _excess(r_ac, r_a)
+        numbers.update(basis="training", excess=excess)
+        held = bool(excess >= CLAIM_3_HELD_AT)
+        return {"id": 3, "claim": text, "held": held, "numbers": numbers,
+                "text": f"{text}: {_verdict(held)}. Mean team return over the last 10% of training episodes on {sorted(w_ac)[0]}: "
+                        f"AC-MASAC {r_ac:.0f} ({len(ac)} seeds), A-MASAC {r_a:.0f} ({len(a)} seeds): {excess:+.0%} "
+                        f"(the paper: +82%; held from +41%)."}
+    # The curriculum ended the budget on another world than A-MASAC's, so their training returns are of different
+    # tasks. The same question asked on one task instead: each final policy's team return on the comparison's
+    # last world (the hardest, A-MASAC's own), the same evaluation episodes for both.
+    world = doc["settings"]["worlds"][-1]
+    e_ac, e_a = _eval_team_returns(doc, "acmasac", world), _eval_team_returns(doc, "amasac", world)
+    if not e_ac or not e_a:
         return {"id": 3, "claim": text, "held": None, "numbers": numbers,
-                "text": f"{text}: not judged. The final episodes were on different worlds (AC-MASAC {sorted(w_ac)}, "
-                        f"A-MASAC {sorted(w_a)}), so their returns do not compare."}
-    excess = (r_ac - r_a) / abs(r_a) if r_a != 0 else float("inf")
-    numbers["excess"] = excess
+                "text": f"{text}: not judged. The final training episodes were on different worlds (AC-MASAC {sorted(w_ac)}, "
+                        f"A-MASAC {sorted(w_a)}) and the evaluation has no team return on {world} for both."}
+    m_ac, m_a = float(np.mean(e_ac)), float(np.mean(e_a))
+    excess = _excess(m_ac, m_a)
+    numbers.update(basis=f"evaluation on {world}", eval_world=world, acmasac_eval_return=m_ac, amasac_eval_return=m_a,
+                   acmasac_eval_per_seed=e_ac, amasac_eval_per_seed=e_a, excess=excess)
     held = bool(excess >= CLAIM_3_HELD_AT)
     return {"id": 3, "claim": text, "held": held, "numbers": numbers,
-            "text": f"{text}: {_verdict(held)}. Mean team return over the last 10% of training episodes on {sorted(w_ac)[0]}: "
-                    f"AC-MASAC {r_ac:.0f} ({len(ac)} seeds), A-MASAC {r_a:.0f} ({len(a)} seeds): {excess:+.0%} "
-                    f"(the paper: +82%; held from +41%)."}
+            "text": f"{text}: {_verdict(held)}, judged on the evaluation: the last training episodes were on different worlds "
+                    f"(AC-MASAC {', '.join(sorted(w_ac))}; A-MASAC {', '.join(sorted(w_a))}), so instead each final policy's "
+                    f"mean team return per episode on {world}'s evaluation episodes: AC-MASAC {m_ac:.0f} ({len(e_ac)} seeds), "
+                    f"A-MASAC {m_a:.0f} ({len(e_a)} seeds): {excess:+.0%} (the paper: +82%; held from +41%)."}
 
 
 def _claim_4(agg: dict, worlds: list[str]) -> dict[str, Any]:

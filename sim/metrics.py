@@ -31,6 +31,7 @@ class EpisodeRecord:
     path_length: float  # m, distance the leader flew
     return_leader: float = float("nan")
     return_followers: float = float("nan")  # mean over active followers
+    return_total: float = float("nan")  # the leader's plus every follower's: what a training log's "return" is
     seed: int = -1  # episode seed, -1 when unknown
     slot: int = -1  # env slot it ran in, -1 when unknown
 
@@ -58,7 +59,8 @@ def records_from_episode_info(episode: dict[str, np.ndarray]) -> list[EpisodeRec
             outcome=int(episode["outcome"][i]), length=int(episode["length"][i]), fkr=float(episode["fkr"][i]),
             fkr_per_follower=float(episode["fkr_per_follower"][i]), min_separation=float(episode["min_separation"][i]),
             path_length=float(episode["path_length"][i]), return_leader=float(episode["return_leader"][i]),
-            return_followers=float(episode["return_followers"][i]), seed=int(episode["seed"][i]), slot=int(i)))
+            return_followers=float(episode["return_followers"][i]), return_total=float(episode["return_total"][i]),
+            seed=int(episode["seed"][i]), slot=int(i)))
     return out
 
 
@@ -150,7 +152,7 @@ def score_trajectory(
     return EpisodeRecord(
         outcome=int(outcome), length=T, fkr=totals["fkr"], fkr_per_follower=totals["fkr_per_follower"],
         min_separation=totals["min_separation"], path_length=totals["path_length"], return_leader=totals["return_leader"],
-        return_followers=totals["return_followers"], seed=seed)
+        return_followers=totals["return_followers"], return_total=totals["return_total"], seed=seed)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -228,6 +230,7 @@ def summarize(records: Iterable[EpisodeRecord], n_boot: int = 2000, seed: int = 
         "min_separation": separation_summary(seps),
         "path_length": {"mean": float(np.mean([r.path_length for r in recs]))},
         "return_leader": {"mean": _finite_mean([r.return_leader for r in recs])},
+        "return_total": {"mean": _finite_mean([r.return_total for r in recs])},
     }
 
 

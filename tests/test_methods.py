@@ -309,8 +309,11 @@ def test_compare_writes_json_figures_table_and_claims(runs, tmp_path):
     assert agg["n"] == 2 and agg["ci95"] is not None and doc["aggregate"]["apf"]["world1"]["sr"]["ci95"] is None
     assert doc["budgets"]["equal"] and all(r["complete"] for m in COMPARISON for r in doc["runs"][m].values())
     assert [c["id"] for c in doc["claims"]] == [1, 2, 3, 4] and all(c["held"] in (True, False, None) for c in doc["claims"])
-    # the smoke AC-MASAC never left world1 while A-MASAC trained on world5: their returns do not compare
-    assert doc["claims"][2]["held"] is None and "different worlds" in doc["claims"][2]["text"]
+    # the smoke AC-MASAC never left world1 while A-MASAC trained on world5: their training returns do not compare, so
+    # the claim is judged on both final policies' team return in the world5 evaluation
+    c3 = doc["claims"][2]
+    assert c3["held"] in (True, False) and "judged on the evaluation" in c3["text"] and c3["numbers"]["basis"] == "evaluation on world5"
+    assert c3["numbers"]["acmasac_eval_return"] == doc["results"]["acmasac"]["world5"]["1"]["return_total"]["mean"]
     for name in ("metrics.png", "training_reward.png", "trajectories_world5.png"):
         assert (out / name).stat().st_size > 10_000, name
     md = (out / "compare.md").read_text()
@@ -406,6 +409,17 @@ def test_claims_follow_the_numbers():
     assert "world2 0.95 < 0.99 (C-MASAC)" in c[0]["text"]
     assert judge_claims(_doc({"acmasac": good["acmasac"]}, w))[1]["held"] is None  # no C-MASAC: not judged
     assert "(on 3 training seeds of AC-MASAC and 3 of C-MASAC)" in c[1]["text"]  # what a judgement rests on is said
+    # final training episodes on different worlds: the excess is judged on the last world's evaluation team return
+    runs["acmasac"]["1"]["training"]["worlds"] = ["world4"]
+    other = _doc(good, w, runs)
+    other["results"] = {"acmasac": {"world2": {"1": {"return_total": {"mean": 150.0}}}},
+                        "amasac": {"world2": {"1": {"return_total": {"mean": 100.0}}, "2": {"return_total": {"mean": 50.0}}}}}
+    c3 = judge_claims(other)[2]
+    assert c3["held"] is True and c3["numbers"]["basis"] == "evaluation on world2" and abs(c3["numbers"]["excess"] - 1.0) < 1e-9
+    other["results"]["acmasac"]["world2"]["1"]["return_total"]["mean"] = 80.0  # only 7% above the A-MASAC mean of 75
+    assert judge_claims(other)[2]["held"] is False
+    del other["results"]
+    assert judge_claims(other)[2]["held"] is None  # no evaluation returns: not judged
     one = _doc(good, w, runs)
     for m in ("acmasac", "cmasac"):
         for x in w:
