@@ -10,8 +10,8 @@ How each claim is decided (docs/methods.md, How the claims are judged), always o
    return over the last 10% of its training episodes (at least 20); the excess is
    (R_AC - R_A) / |R_A|, held when it is at least half the claimed 82% (>= 41%). Comparable only
    when both methods' last training episodes were on the same world; otherwise the same excess is
-   judged on each final policy's mean team return on the comparison's last world (world5, the same
-   evaluation episodes for both), and the text says so.
+   judged on each final policy's mean team return on world5 (else the comparison's last world; the
+   same evaluation episodes for both), and the text says so.
 4. "RRT* has the worst SMT and near-zero FKR": the paper counts a higher SMT as better (it reports
    AC-MASAC's "superior SR and SMT"; SMT = SR x mean episode length), so worst = the lowest SMT of
    all methods on every world; near-zero = FKR <= 0.05 averaged over the worlds. Held when both are.
@@ -127,7 +127,8 @@ def _claim_3(doc: dict) -> dict[str, Any]:
     # The curriculum ended the budget on another world than A-MASAC's, so their training returns are of different
     # tasks. The same question asked on one task instead: each final policy's team return on the comparison's
     # last world (the hardest, A-MASAC's own), the same evaluation episodes for both.
-    world = doc["settings"]["worlds"][-1]
+    worlds = doc["settings"]["worlds"]
+    world = "world5" if "world5" in worlds else worlds[-1]
     e_ac, e_a = _eval_team_returns(doc, "acmasac", world), _eval_team_returns(doc, "amasac", world)
     if not e_ac or not e_a:
         return {"id": 3, "claim": text, "held": None, "numbers": numbers,
