@@ -106,34 +106,53 @@ def _run_facts(folder: Path, seed: str) -> tuple[dict, dict, int | None]:
 
 
 # -- evaluation --------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=256)
+def _sha256_of(path: str, size: int, mtime_ns: int) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    """A file's sha256, computed once per (path, size, mtime): a 100 MB checkpoint is scored on five worlds."""
+    st = path.stat()
+    return _sha256_of(str(path), st.st_size, st.st_mtime_ns)
 
 
 @functools.lru_cache(maxsize=1)
 def scorer_digest() -> str:
     """One digest of the code an evaluation's figures come from: the simulator package's modules (the world, its
-    rules, the scorer, the ONNX runtime), policies/evaluate.py, the classic controllers and the torch networks a
-    checkpoint is flown with. A cached evaluation made by other code is not reused."""
+    rules, the scorer, the ONNX runtime), the policies package (the evaluator, the classic controllers, the networks
+    and learners a checkpoint is rebuilt and flown with; not the comparison's own modules, which only read the
+    results), and the versions of numpy, onnxruntime and torch. A cached evaluation made by other code is not reused."""
+    from importlib import metadata
+
     root = Path(__file__).resolve().parent.parent
-    files = sorted((root / "sim").glob("*.py")) + [root / "policies" / n for n in (
-        "evaluate.py", "classic.py", "rrtstar.py", "networks.py", "pooling.py", "features.py")]
+    files = sorted((root / "sim").glob("*.py")) + sorted(f for f in (root / "policies").glob("*.py")
+                                                          if not f.name.startswith("compare"))
     h = hashlib.sha256()
     for f in files:
         h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
+    for package in ("numpy", "onnxruntime", "torch"):
+        try:
+            h.update(f"{package}=={metadata.version(package)}".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{package} absent".encode())
     return h.hexdigest()
 
 
 def _cache_key(record: dict, world: str, episodes: int, seed: int) -> dict:
     """What an evaluation's result depends on, by content rather than by file times, so that a cache committed
-    beside the results (results/compare/partial/evals) is reused on a fresh clone: the policy (a sealed policy's
-    manifest digest, which covers its graphs' sha256; a checkpoint's sha256), the world file, the scorer's code,
-    the episodes and the evaluation seed."""
+    beside the results (results/compare/partial/evals) is reused on a fresh clone: the policy's bytes (every file of
+    a sealed policy folder, or the checkpoint), the world file's, the scoring code's (scorer_digest), the episodes
+    and the evaluation seed."""
     from sim.worlds import world_path
 
     p = Path(record["policy"])
-    if (p / "manifest.json").is_file():
-        policy = json.loads((p / "manifest.json").read_text()).get("digest", {}).get("sha256") or _sha256(p / "manifest.json")
+    if p.is_dir():
+        policy = hashlib.sha256("".join(f"{f.name}:{_sha256(f)};" for f in sorted(p.iterdir()) if f.is_file()).encode()).hexdigest()
     elif p.is_file():
         policy = _sha256(p)
     else:
@@ -157,8 +176,9 @@ def evaluate_all(methods: list[str], runs_found: dict[str, dict[str, dict]], wor
         record = runs_found[m][s]
         path = cache / f"{m}_seed{s if s != CLASSIC_SEED else 'none'}_{Path(w).stem}.json"
         key = _cache_key(record, w, episodes, seed)
-        if path.is_file() and json.loads(path.read_text()).get("key") == key:
-            results[m][w][s] = json.loads(path.read_text())["summary"]
+        cached = json.loads(path.read_text()) if path.is_file() else {}
+        if cached.get("key") == key:
+            results[m][w][s] = cached["summary"] | {"policy": record["policy"]}  # the same bytes, wherever they lie now
             continue
         start = time.monotonic()
         if (m, s) not in policies:

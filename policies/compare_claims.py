@@ -8,10 +8,10 @@ How each claim is decided (docs/methods.md, How the claims are judged), always o
    (the difference in points is reported too).
 3. "final training reward about 82% above A-MASAC": the final reward of a run is its mean team
    return over the last 10% of its training episodes (at least 20); the excess is
-   (R_AC - R_A) / |R_A|, held when it is at least half the claimed 82% (>= 41%). Comparable only
-   when both methods' last training episodes were on the same world; otherwise the same excess is
-   judged on each final policy's mean team return on world5 (else the comparison's last world; the
-   same evaluation episodes for both), and the text says so.
+   (R_AC - R_A) / R_A, held when it is at least half the claimed 82% (>= 41%); not judged when R_A
+   is not positive. Comparable only when every run's final episodes were on one and the same world;
+   otherwise the same excess is judged on a proxy, each final policy's mean team return on world5
+   (else the comparison's last world; the same evaluation episodes for both), and the text says so.
 4. "RRT* has the worst SMT and near-zero FKR": the paper counts a higher SMT as better (it reports
    AC-MASAC's "superior SR and SMT"; SMT = SR x mean episode length), so worst = the lowest SMT of
    all methods on every world; near-zero = FKR <= 0.05 averaged over the worlds. Held when both are.
@@ -86,14 +86,21 @@ def _claim_2(agg: dict, worlds: list[str]) -> dict[str, Any]:
                     "; ".join(f"{w} {d['acmasac']:.2f} vs {d['cmasac']:.2f}" for w, d in per_world.items()) + "."}
 
 
-def _final_rewards(doc: dict, m: str) -> tuple[list[float], set[str]]:
-    vals, worlds = [], set()
+def _final_rewards(doc: dict, m: str) -> tuple[list[float], list[frozenset[str]]]:
+    """Each run's final training reward and the worlds its final episodes were on."""
+    vals, worlds = [], []
     for r in doc["runs"].get(m, {}).values():
         t = r.get("training") or {}
         if t.get("final_return") is not None:
             vals.append(t["final_return"])
-            worlds |= set(t["worlds"])
+            worlds.append(frozenset(t["worlds"]))
     return vals, worlds
+
+
+def _one_world(*per_run: list[frozenset[str]]) -> str | None:
+    """The world every run's final episodes were on, when that is one and the same world for all; else None."""
+    every = {w for runs in per_run for w in runs}
+    return next(iter(next(iter(every)))) if len(every) == 1 and len(next(iter(every))) == 1 else None
 
 
 def _eval_team_returns(doc: dict, m: str, world: str) -> list[float]:
@@ -103,8 +110,9 @@ def _eval_team_returns(doc: dict, m: str, world: str) -> list[float]:
     return [float(v) for v in vals if v is not None and np.isfinite(v)]
 
 
-def _excess(r_ac: float, r_a: float) -> float:
-    return (r_ac - r_a) / abs(r_a) if r_a != 0 else float("inf")
+def _excess(r_ac: float, r_a: float) -> float | None:
+    """(R_AC - R_A) / R_A; None when R_A is not positive, where "X% above" has no meaning."""
+    return (r_ac - r_a) / r_a if r_a > 0 else None
 
 
 def _claim_3(doc: dict) -> dict[str, Any]:
@@ -114,36 +122,48 @@ def _claim_3(doc: dict) -> dict[str, Any]:
     if not ac or not a:
         return {"id": 3, "claim": text, "held": None, "numbers": {}, "text": f"{text}: not judged (needs AC-MASAC and A-MASAC runs)."}
     r_ac, r_a = float(np.mean(ac)), float(np.mean(a))
+    names = lambda runs: sorted({w for r in runs for w in r})  # noqa: E731
     numbers = {"acmasac_final_return": r_ac, "amasac_final_return": r_a, "acmasac_per_seed": ac, "amasac_per_seed": a,
-               "acmasac_worlds": sorted(w_ac), "amasac_worlds": sorted(w_a)}
-    if w_ac == w_a:
+               "acmasac_worlds": names(w_ac), "amasac_worlds": names(w_a)}
+    same = _one_world(w_ac, w_a)
+    if same is not None:
         excess = _excess(r_ac, r_a)
         numbers.update(basis="training", excess=excess)
+        if excess is None:
+            return {"id": 3, "claim": text, "held": None, "numbers": numbers,
+                    "text": f"{text}: not judged. A-MASAC's final training reward on {same} is {r_a:.0f}, not positive, "
+                            f"so no excess over it is defined (AC-MASAC {r_ac:.0f})."}
         held = bool(excess >= CLAIM_3_HELD_AT)
         return {"id": 3, "claim": text, "held": held, "numbers": numbers,
-                "text": f"{text}: {_verdict(held)}. Mean team return over the last 10% of training episodes on {sorted(w_ac)[0]}: "
+                "text": f"{text}: {_verdict(held)}. Mean team return over the last 10% of training episodes on {same}: "
                         f"AC-MASAC {r_ac:.0f} ({len(ac)} seeds), A-MASAC {r_a:.0f} ({len(a)} seeds): {excess:+.0%} "
                         f"(the paper: +82%; held from +41%)."}
-    # The curriculum ended the budget on another world than A-MASAC's, so their training returns are of different
-    # tasks. The same question asked on one task instead: each final policy's team return on the comparison's
-    # last world (the hardest, A-MASAC's own), the same evaluation episodes for both.
+    # The budget ended the curriculum's runs on other worlds than A-MASAC's (or a run's final episodes spanned a stage
+    # change), so their training returns are of different tasks. A proxy on one task instead: each final policy's
+    # mean team return on world5's evaluation episodes (the same episodes for both, deterministic actions, the
+    # evaluated world's reward, not each training world's).
     worlds = doc["settings"]["worlds"]
     world = "world5" if "world5" in worlds else worlds[-1]
     e_ac, e_a = _eval_team_returns(doc, "acmasac", world), _eval_team_returns(doc, "amasac", world)
+    differ = (f"the last training episodes were not all on one world (AC-MASAC {', '.join(names(w_ac))}; "
+              f"A-MASAC {', '.join(names(w_a))})")
     if not e_ac or not e_a:
         return {"id": 3, "claim": text, "held": None, "numbers": numbers,
-                "text": f"{text}: not judged. The final training episodes were on different worlds (AC-MASAC {sorted(w_ac)}, "
-                        f"A-MASAC {sorted(w_a)}) and the evaluation has no team return on {world} for both."}
+                "text": f"{text}: not judged: {differ}, and the evaluation has no team return on {world} for both."}
     m_ac, m_a = float(np.mean(e_ac)), float(np.mean(e_a))
     excess = _excess(m_ac, m_a)
     numbers.update(basis=f"evaluation on {world}", eval_world=world, acmasac_eval_return=m_ac, amasac_eval_return=m_a,
                    acmasac_eval_per_seed=e_ac, amasac_eval_per_seed=e_a, excess=excess)
+    if excess is None:
+        return {"id": 3, "claim": text, "held": None, "numbers": numbers,
+                "text": f"{text}: not judged: {differ}, and on {world}'s evaluation A-MASAC's mean team return is "
+                        f"{m_a:.0f}, not positive, so no excess over it is defined (AC-MASAC {m_ac:.0f})."}
     held = bool(excess >= CLAIM_3_HELD_AT)
     return {"id": 3, "claim": text, "held": held, "numbers": numbers,
-            "text": f"{text}: {_verdict(held)}, judged on the evaluation: the last training episodes were on different worlds "
-                    f"(AC-MASAC {', '.join(sorted(w_ac))}; A-MASAC {', '.join(sorted(w_a))}), so instead each final policy's "
-                    f"mean team return per episode on {world}'s evaluation episodes: AC-MASAC {m_ac:.0f} ({len(e_ac)} seeds), "
-                    f"A-MASAC {m_a:.0f} ({len(e_a)} seeds): {excess:+.0%} (the paper: +82%; held from +41%)."}
+            "text": f"{text}: {_verdict(held)}, judged on a proxy: {differ}, so instead each final policy's mean team "
+                    f"return per episode on {world}'s evaluation episodes (deterministic actions, that world's reward): "
+                    f"AC-MASAC {m_ac:.0f} ({len(e_ac)} seeds), A-MASAC {m_a:.0f} ({len(e_a)} seeds): {excess:+.0%} "
+                    f"(the paper: +82%; held from +41%)."}
 
 
 def _claim_4(agg: dict, worlds: list[str]) -> dict[str, Any]:

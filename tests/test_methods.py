@@ -312,7 +312,8 @@ def test_compare_writes_json_figures_table_and_claims(runs, tmp_path):
     # the smoke AC-MASAC never left world1 while A-MASAC trained on world5: their training returns do not compare, so
     # the claim is judged on both final policies' team return in the world5 evaluation
     c3 = doc["claims"][2]
-    assert c3["held"] in (True, False) and "judged on the evaluation" in c3["text"] and c3["numbers"]["basis"] == "evaluation on world5"
+    assert c3["numbers"]["basis"] == "evaluation on world5" and "not all on one world" in c3["text"]
+    assert (c3["held"] is None) == (c3["numbers"]["amasac_eval_return"] <= 0)  # no excess over a non-positive return
     assert c3["numbers"]["acmasac_eval_return"] == doc["results"]["acmasac"]["world5"]["1"]["return_total"]["mean"]
     for name in ("metrics.png", "training_reward.png", "trajectories_world5.png"):
         assert (out / name).stat().st_size > 10_000, name
@@ -418,8 +419,14 @@ def test_claims_follow_the_numbers():
     assert c3["held"] is True and c3["numbers"]["basis"] == "evaluation on world2" and abs(c3["numbers"]["excess"] - 1.0) < 1e-9
     other["results"]["acmasac"]["world2"]["1"]["return_total"]["mean"] = 80.0  # only 7% above the A-MASAC mean of 75
     assert judge_claims(other)[2]["held"] is False
+    other["results"]["amasac"]["world2"]["1"]["return_total"]["mean"] = -300.0  # A-MASAC's mean now -125: "% above" undefined
+    c3 = judge_claims(other)[2]
+    assert c3["held"] is None and "not positive" in c3["text"] and c3["numbers"]["excess"] is None
     del other["results"]
     assert judge_claims(other)[2]["held"] is None  # no evaluation returns: not judged
+    runs["acmasac"]["1"]["training"]["worlds"] = ["world4", "world5_meanmatch"]  # its last episodes spanned a stage change
+    c3 = judge_claims(_doc(good, w, runs))[2]
+    assert c3["numbers"].get("basis") != "training" and "not all on one world" in c3["text"]
     one = _doc(good, w, runs)
     for m in ("acmasac", "cmasac"):
         for x in w:
