@@ -127,17 +127,9 @@ def _claim_3(doc: dict) -> dict[str, Any]:
                "acmasac_worlds": names(w_ac), "amasac_worlds": names(w_a)}
     same = _one_world(w_ac, w_a)
     if same is not None:
-        excess = _excess(r_ac, r_a)
-        numbers.update(basis="training", excess=excess)
-        if excess is None:
-            return {"id": 3, "claim": text, "held": None, "numbers": numbers,
-                    "text": f"{text}: not judged. A-MASAC's final training reward on {same} is {r_a:.0f}, not positive, "
-                            f"so no excess over it is defined (AC-MASAC {r_ac:.0f})."}
-        held = bool(excess >= CLAIM_3_HELD_AT)
-        return {"id": 3, "claim": text, "held": held, "numbers": numbers,
-                "text": f"{text}: {_verdict(held)}. Mean team return over the last 10% of training episodes on {same}: "
-                        f"AC-MASAC {r_ac:.0f} ({len(ac)} seeds), A-MASAC {r_a:.0f} ({len(a)} seeds): {excess:+.0%} "
-                        f"(the paper: +82%; held from +41%)."}
+        numbers["basis"] = "training"
+        return _excess_claim(text, numbers, (r_ac, len(ac)), (r_a, len(a)), "",
+                             f"mean team return over the last 10% of training episodes on {same}")
     # The budget ended the curriculum's runs on other worlds than A-MASAC's (or a run's final episodes spanned a stage
     # change), so their training returns are of different tasks. A proxy on one task instead: each final policy's
     # mean team return on world5's evaluation episodes (the same episodes for both, deterministic actions, the
@@ -151,19 +143,25 @@ def _claim_3(doc: dict) -> dict[str, Any]:
         return {"id": 3, "claim": text, "held": None, "numbers": numbers,
                 "text": f"{text}: not judged: {differ}, and the evaluation has no team return on {world} for both."}
     m_ac, m_a = float(np.mean(e_ac)), float(np.mean(e_a))
-    excess = _excess(m_ac, m_a)
     numbers.update(basis=f"evaluation on {world}", eval_world=world, acmasac_eval_return=m_ac, amasac_eval_return=m_a,
-                   acmasac_eval_per_seed=e_ac, amasac_eval_per_seed=e_a, excess=excess)
+                   acmasac_eval_per_seed=e_ac, amasac_eval_per_seed=e_a)
+    return _excess_claim(text, numbers, (m_ac, len(e_ac)), (m_a, len(e_a)), f", judged on a proxy ({differ})",
+                         f"each final policy's mean team return per episode on {world}'s evaluation episodes "
+                         "(deterministic actions, that world's reward)")
+
+
+def _excess_claim(text: str, numbers: dict, ac: tuple[float, int], a: tuple[float, int], basis: str, measure: str) -> dict:
+    """Claim 3's verdict on one measure of AC-MASAC (value, seeds) against A-MASAC's: held from half the claimed excess."""
+    (r_ac, n_ac), (r_a, n_a) = ac, a
+    excess = numbers["excess"] = _excess(r_ac, r_a)
     if excess is None:
         return {"id": 3, "claim": text, "held": None, "numbers": numbers,
-                "text": f"{text}: not judged: {differ}, and on {world}'s evaluation A-MASAC's mean team return is "
-                        f"{m_a:.0f}, not positive, so no excess over it is defined (AC-MASAC {m_ac:.0f})."}
+                "text": f"{text}: not judged{basis}: A-MASAC's {measure} is {r_a:.0f}, not positive, so no excess over "
+                        f"it is defined (AC-MASAC {r_ac:.0f})."}
     held = bool(excess >= CLAIM_3_HELD_AT)
     return {"id": 3, "claim": text, "held": held, "numbers": numbers,
-            "text": f"{text}: {_verdict(held)}, judged on a proxy: {differ}, so instead each final policy's mean team "
-                    f"return per episode on {world}'s evaluation episodes (deterministic actions, that world's reward): "
-                    f"AC-MASAC {m_ac:.0f} ({len(e_ac)} seeds), A-MASAC {m_a:.0f} ({len(e_a)} seeds): {excess:+.0%} "
-                    f"(the paper: +82%; held from +41%)."}
+            "text": f"{text}: {_verdict(held)}{basis}. The {measure}: AC-MASAC {r_ac:.0f} ({n_ac} seeds), A-MASAC "
+                    f"{r_a:.0f} ({n_a} seeds): {excess:+.0%} (the paper: +82%; held from +41%)."}
 
 
 def _claim_4(agg: dict, worlds: list[str]) -> dict[str, Any]:
