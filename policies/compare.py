@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from policies.methods import CLASSIC, METHODS
+from sim.policy_manifest import sha256
 from sim.seeds import EVAL_SEED_BASE
 
 METRICS = ("sr", "smt", "fkr", "fkr_per_follower", "mean_length")
@@ -108,11 +109,7 @@ def _run_facts(folder: Path, seed: str) -> tuple[dict, dict, int | None]:
 # -- evaluation --------------------------------------------------------------------------------
 @functools.lru_cache(maxsize=256)
 def _sha256_of(path: str, size: int, mtime_ns: int) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    return sha256(Path(path))  # size and mtime only key the memo
 
 
 def _sha256(path: Path) -> str:

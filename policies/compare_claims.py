@@ -41,10 +41,9 @@ def _verdict(held: bool | None) -> str:
 
 def _seeds(agg: dict, worlds: list[str], *methods: str) -> str:
     """How many training seeds a judgement rests on, e.g. "on 1 training seed of AC-MASAC and 3 of C-MASAC"."""
-    parts = [f"{agg[m][worlds[0]]['sr']['n']} of {LABELS[m]}" for m in methods]
-    n0 = agg[methods[0]][worlds[0]]["sr"]["n"]
-    parts[0] = f"{n0} training seed{'s' if n0 != 1 else ''} of {LABELS[methods[0]]}"
-    return "on " + " and ".join(parts)
+    counts = [(agg[m][worlds[0]]["sr"]["n"], LABELS[m]) for m in methods]
+    (n0, first), rest = counts[0], counts[1:]
+    return f"on {n0} training seed{'s' if n0 != 1 else ''} of {first}" + "".join(f" and {n} of {label}" for n, label in rest)
 
 
 def _claim_1(agg: dict, worlds: list[str]) -> dict[str, Any]:
@@ -97,10 +96,15 @@ def _final_rewards(doc: dict, m: str) -> tuple[list[float], list[frozenset[str]]
     return vals, worlds
 
 
-def _one_world(*per_run: list[frozenset[str]]) -> str | None:
+def _worlds(runs: list[frozenset[str]]) -> set[str]:
+    """Every world the given runs' final episodes were on."""
+    return set().union(*runs)
+
+
+def _one_world(*per_method: list[frozenset[str]]) -> str | None:
     """The world every run's final episodes were on, when that is one and the same world for all; else None."""
-    every = {w for runs in per_run for w in runs}
-    return next(iter(next(iter(every)))) if len(every) == 1 and len(next(iter(every))) == 1 else None
+    every = set().union(*(_worlds(runs) for runs in per_method))
+    return next(iter(every)) if len(every) == 1 else None
 
 
 def _eval_team_returns(doc: dict, m: str, world: str) -> list[float]:
@@ -122,9 +126,8 @@ def _claim_3(doc: dict) -> dict[str, Any]:
     if not ac or not a:
         return {"id": 3, "claim": text, "held": None, "numbers": {}, "text": f"{text}: not judged (needs AC-MASAC and A-MASAC runs)."}
     r_ac, r_a = float(np.mean(ac)), float(np.mean(a))
-    names = lambda runs: sorted({w for r in runs for w in r})  # noqa: E731
     numbers = {"acmasac_final_return": r_ac, "amasac_final_return": r_a, "acmasac_per_seed": ac, "amasac_per_seed": a,
-               "acmasac_worlds": names(w_ac), "amasac_worlds": names(w_a)}
+               "acmasac_worlds": sorted(_worlds(w_ac)), "amasac_worlds": sorted(_worlds(w_a))}
     same = _one_world(w_ac, w_a)
     if same is not None:
         numbers["basis"] = "training"
@@ -137,8 +140,8 @@ def _claim_3(doc: dict) -> dict[str, Any]:
     worlds = doc["settings"]["worlds"]
     world = "world5" if "world5" in worlds else worlds[-1]
     e_ac, e_a = _eval_team_returns(doc, "acmasac", world), _eval_team_returns(doc, "amasac", world)
-    differ = (f"the last training episodes were not all on one world (AC-MASAC {', '.join(names(w_ac))}; "
-              f"A-MASAC {', '.join(names(w_a))})")
+    differ = (f"the last training episodes were not all on one world (AC-MASAC {', '.join(sorted(_worlds(w_ac)))}; "
+              f"A-MASAC {', '.join(sorted(_worlds(w_a)))})")
     if not e_ac or not e_a:
         return {"id": 3, "claim": text, "held": None, "numbers": numbers,
                 "text": f"{text}: not judged: {differ}, and the evaluation has no team return on {world} for both."}
