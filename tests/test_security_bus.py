@@ -158,10 +158,12 @@ def test_only_the_ground_station_sets_the_mission_and_statuses_are_verified(sign
     wait_for(lambda: (gs.publish(Mission(1, "active", (500.0, 480.0))) or got), 10, "the signed mission")
     leader_key = BusAuth.from_key_dir(keys, 1).signer
     end = encode_mission(Mission(2**62, "end", (0.0, 0.0)))
-    attacker.put(mission_key("sec"), end)  # unsigned
-    attacker.put(mission_key("sec"), leader_key.seal(mission_key("sec"), end))  # a vehicle may not set the mission
-    wait_for(lambda: buses[2].counters()["dropped"].get("role", 0) >= 1
-             and buses[2].counters()["dropped"].get("unsigned", 0) >= 1, 10, "the refusals")
+    def forge() -> None:  # sent until refused: a best-effort sample may be lost before the attacker's route is up
+        attacker.put(mission_key("sec"), end)  # unsigned
+        attacker.put(mission_key("sec"), leader_key.seal(mission_key("sec"), end))  # a vehicle may not set the mission
+
+    wait_for(lambda: forge() or (buses[2].counters()["dropped"].get("role", 0) >= 1
+                                 and buses[2].counters()["dropped"].get("unsigned", 0) >= 1), 10, "the refusals")
     assert all(m.state == "active" for m in got)
     gs.publish(Mission(2, "end", (500.0, 480.0)))  # the real ground station keeps control (seq 2 < 2**62)
     wait_for(lambda: got[-1].state == "end", 10, "the real end")
