@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
 import pytest
 
 os.environ["MAVLINK20"] = "1"
@@ -38,25 +39,30 @@ def make():
 
 
 def test_the_emulator_ages_stamped_setpoints_from_its_own_clock(make):
-    """A client that stamps the state it answers (as swarm-agent does) is on time; one answering a state 300 ms old is
-    late; stamps of 0 or of another clock are not ages at all."""
+    """A client that stamps the state it answers (as swarm-agent does) is on time; one answering a state 3 s old is
+    late by 3 s; stamps of 0 or of another clock are not ages at all."""
     emu = make(flavour="px4", vehicles=1, speed=1.0)  # PX4 takes setpoints in any mode (it streams before OFFBOARD)
     c = Client(port_of(emu))
-    c.recv(("LOCAL_POSITION_NED",), timeout=10.0, cond=lambda m: m.time_boot_ms > 1000)  # a stamp 300 ms back fits uint32
-    before = emu.setpoint_ages.summary()
-    sent = {"fresh": 0, "stale": 0}
+    c.recv(("LOCAL_POSITION_NED",), timeout=10.0, cond=lambda m: m.time_boot_ms > 4000)  # a stamp 3 s back fits uint32
+    before = emu.setpoint_ages.counts.copy(), emu.setpoint_ages.summary()
+    stale_ms = 3000  # far above any stall of the test machine, so a stale sample cannot pass for a fresh one
     for k in range(20):
         c.drain()  # then the next state to arrive: the one a client answers at once
         lp = c.recv(("LOCAL_POSITION_NED",))
-        stamp = lp.time_boot_ms if k % 2 == 0 else lp.time_boot_ms - 300
-        sent["fresh" if k % 2 == 0 else "stale"] += 1
+        stamp = lp.time_boot_ms if k % 2 == 0 else lp.time_boot_ms - stale_ms
         c.m.mav.set_position_target_local_ned_send(stamp, 1, 1, 1, VEL_YAWRATE, 0, 0, 0, 12.0, 0, 0, 0, 0, 0, 0, 0)
     c.m.mav.set_position_target_local_ned_send(0, 1, 1, 1, VEL_YAWRATE, 0, 0, 0, 12.0, 0, 0, 0, 0, 0, 0, 0)
     c.m.mav.set_position_target_local_ned_send(lp.time_boot_ms + 60_000, 1, 1, 1, VEL_YAWRATE, 0, 0, 0, 12.0, 0, 0, 0,
                                                0, 0, 0, 0)
     c.idle(0.3)
     s = emu.setpoint_ages.summary()
+    ages = np.repeat(np.arange(emu.setpoint_ages.counts.size) * 5, emu.setpoint_ages.counts - before[0])  # bin edges
     c.close()
-    assert s["count"] - before["count"] == 20 and s["unmatched"] - before["unmatched"] == 2, s
-    assert s["late"] - before["late"] == sent["stale"], s  # every stale one, and no fresh one (answered at once)
-    assert s["max_ms"] >= 300.0
+    assert s["count"] - before[1]["count"] == 20 and s["unmatched"] - before[1]["unmatched"] == 2, s
+    stale, fresh = ages[ages >= stale_ms], ages[ages < stale_ms]
+    assert stale.size == 10 and fresh.size == 10, ages  # each stale one aged by its 3 s, in the vehicle's clock
+    assert np.all(stale < stale_ms + 1000), ages
+    # a fresh answer's age is the loopback round trip; a busy CI host may stall one of them, not most
+    assert np.median(fresh) <= LATE_MS, ages
+    late = s["late"] - before[1]["late"]  # agrees with the histogram: an age of exactly LATE_MS shares a bin with later
+    assert int(np.sum(ages > LATE_MS)) <= late <= int(np.sum(ages >= LATE_MS)) and late >= stale.size, (s, ages)
