@@ -118,14 +118,16 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
         assert a.link.counters.sent_setpoints >= a.policy_ticks
     # what the vehicles fly is the policy's turn rate (the emulator inverts the setpoint to [u, omega])
     # Sampled from outside both loops: a busy machine may sample between an agent's new action and the emulator
-    # applying its setpoint, so a flown turn rate counts when it is one of the actions seen in the last two samples.
-    matches, seen = 0, []
-    for _ in range(10):
+    # applying its setpoint, so a flown turn rate counts when it is one of the actions seen in the last two samples;
+    # sampled until two matched (ten samples, 0.13 s, when idle), within a bound for a starved emulator thread.
+    matches, seen, flown = 0, [], []
+    deadline = time.monotonic() + 15
+    while matches < 2 and not emu.episode.finished and time.monotonic() < deadline:
         seen.append([None if a.last_action is None else float(a.last_action[1]) for a in s.agents])
         flown = [float(w) for w in emu.omega]
         matches += any(all(x is not None and abs(x - w) < 1e-3 for x, w in zip(acts, flown)) for acts in seen[-3:])
         await asyncio.sleep(0.013)
-    acts = seen[-1]
+    acts = seen[-1] if seen else None
     assert emu.episode.finished or matches >= 2, (acts, flown)
     assert running and span_s >= 3.0 and ticks_at >= 10, (running, span_s, ticks_at, emu.episode.outcome)
     # the tick follows the vehicle clock: rate_hz ticks per second of the leader's own clock (time_boot_ms as it has
@@ -153,7 +155,7 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
     s.gs.publish(Mission(2, "end", s.goal))
     await s.wait(lambda: all(a.state == State.HOLDING for a in s.agents), 30, "HOLDING")
     hold_mode = "HOLD" if flavour == "px4" else "BRAKE"
-    await s.wait(lambda: all(emu.vehicle_state(i)["mode"] == hold_mode for i in range(vehicles)), 5, hold_mode)
+    await s.wait(lambda: all(emu.vehicle_state(i)["mode"] == hold_mode for i in range(vehicles)), 15, hold_mode)
     sent = [a.link.counters.sent_setpoints for a in s.agents]
     await asyncio.sleep(0.5)
     assert [a.link.counters.sent_setpoints for a in s.agents] == sent  # holding: no more setpoints
@@ -188,7 +190,7 @@ async def test_malformed_bus_payloads_are_counted_and_ignored(swarm_factory):
         key = obs_key("test", 7 if reason == "id_mismatch" else 1)
         s.gs.put_raw(key, data)
     s.gs.put_raw("swarm/test/mission", b"{not json")
-    await s.wait(lambda: sum(follower.bus.counters()["dropped"].values()) >= len(junk) + 1, 5, "the drops")
+    await s.wait(lambda: sum(follower.bus.counters()["dropped"].values()) >= len(junk) + 1, 15, "the drops")
     dropped = follower.bus.counters()["dropped"]
     for reason in junk:
         assert dropped.get(reason, 0) >= 1, dropped
@@ -225,7 +227,7 @@ async def test_follower_holds_when_its_leader_stops_publishing(swarm_factory):
     last = follower.bus.teammates[leader.cfg.uav_id]
     held_at_ms = last.arrived_ms + judged_s * 1000.0 - last.late_ms
     assert held_at_ms - quiet_from_ms <= 3600, (held_at_ms, quiet_from_ms)  # within that of the cut, not long after
-    await s.wait(lambda: s.emu.vehicle_state(1)["mode"] == "HOLD", 5, "the follower's vehicle in HOLD")
+    await s.wait(lambda: s.emu.vehicle_state(1)["mode"] == "HOLD", 15, "the follower's vehicle in HOLD")
     assert leader.state == State.FLYING  # only the follower reacts
 
 

@@ -7,11 +7,14 @@ and the unicycle's clamped setpoint is announced once and counted."""
 from __future__ import annotations
 
 import math
+import os
 import time
 
 import numpy as np
 import pytest
-from pymavlink import mavutil
+
+os.environ["MAVLINK20"] = "1"  # before pymavlink's first import: it picks the framing then (a later agent signs)
+from pymavlink import mavutil  # noqa: E402
 from test_emulator_pymavlink import (PX4_OFFBOARD, VEL_YAWRATE, Client, enter_setpoint_mode, port_of, sample,
                                      started_emulators, take_off)
 
@@ -36,7 +39,7 @@ def fly_until(c: Client, emu, cond, seconds: float, **sp) -> None:
         c.stream(0.05, **sp)
 
 
-def heartbeat_while_streaming(c: Client, seconds: float = 3.0, **sp):
+def heartbeat_while_streaming(c: Client, seconds: float = 10.0, **sp):
     """The vehicle's next HEARTBEAT, read while `sp` keeps streaming: heartbeats come about once a second of wall
     time, and with the stream stopped the offboard-loss failsafe (COM_OF_LOSS_T, 1 s of wall time) may switch the
     mode before the next one is sent."""
@@ -92,8 +95,14 @@ def test_velocity_follows_a_first_order_lag_of_the_time_constant(make):
     for _ in range(3):
         c.setpoint(mask=VEL_YAWRATE, vn=2.0)  # a step small enough to stay below the tilt limit
     samples = []
-    end = time.monotonic() + 0.4
-    while time.monotonic() < end:
+
+    def spanned() -> bool:  # a sample once the step is under way, and one a time constant later (emulated time)
+        under_way = [s[0] for s in samples if 2.0 - s[3] < 1.4]
+        return bool(under_way) and samples[-1][0] >= under_way[0] + tau
+
+    end = time.monotonic() + 30  # 0.1 s of wall time when idle; the deadline only bounds a failure (a busy host)
+    while not spanned():
+        assert time.monotonic() < end, samples[-3:]
         c.setpoint(mask=VEL_YAWRATE, vn=2.0)
         samples.append(sample(c))
     t = np.array([s[0] for s in samples])
@@ -113,7 +122,7 @@ def test_tilt_limits_the_acceleration_and_shows_in_the_attitude(make):
     forward_n, forward_e = math.sin(st["psi"]), math.cos(st["psi"])  # along the nose
     sp = dict(mask=VEL_YAWRATE, vn=20.0 * forward_n, ve=20.0 * forward_e)
     samples, pitches = [], []
-    end = time.monotonic() + 3.0
+    end = time.monotonic() + 10.0  # 0.3 s of wall time when idle: a bound of the loop, which ends at 15 m/s
     while time.monotonic() < end and (not samples or samples[-1][3] < 15.0):
         c.setpoint(**sp)
         m = c.recv(("LOCAL_POSITION_NED", "ATTITUDE"))
@@ -140,7 +149,7 @@ def test_a_position_target_is_flown_to_and_held(make):
     c.m.mav.set_position_target_local_ned_send(0, 1, 1, 1, POS_HOLD, goal_n, goal_e, -goal_alt, 0, 0, 0, 0, 0, 0, 0, 0)
     c.drain()
     assert c.command(176, 1, 6) == 0
-    end = time.monotonic() + 8
+    end = time.monotonic() + 30  # only bounds a failure: the flight takes emulated time, which a busy host stretches
     while True:
         c.m.mav.set_position_target_local_ned_send(0, 1, 1, 1, POS_HOLD, goal_n, goal_e, -goal_alt, 0, 0, 0, 0, 0, 0, 0,
                                                    0)
@@ -177,7 +186,7 @@ def test_rtl_returns_home_lands_and_disarms(make, flavour, airframe):
     c.recv(("HEARTBEAT",), cond=lambda h: h.get_srcComponent() == 1 and h.custom_mode == (84148224 if flavour == "px4"
                                                                                         else 6))
     wait_for(emu, lambda: not emu.vehicle_state(0)["armed"], 20.0, c)
-    c.idle(0.2)  # the STATUSTEXT of the landing is on its way
+    c.idle_until(lambda: any("Landing detected" in t for t in c.texts), 10.0)  # the STATUSTEXT of the landing is on its way
     end = emu.vehicle_state(0)
     assert end["alt"] == 0.0 and math.hypot(end["x"] - home[0], end["y"] - home[1]) < 3.0
     hb = c.recv(("HEARTBEAT",), cond=lambda h: h.get_srcComponent() == 1 and not h.base_mode & 128)
@@ -197,7 +206,7 @@ def test_land_descends_where_it_is_and_disarms(make, flavour):
     assert c.command(21, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == 0
     at = emu.vehicle_state(0)
     wait_for(emu, lambda: not emu.vehicle_state(0)["armed"], 20.0, c)
-    c.idle(0.2)  # the STATUSTEXT of the landing is on its way
+    c.idle_until(lambda: any("Landing detected" in t for t in c.texts), 10.0)  # the STATUSTEXT of the landing is on its way
     end = emu.vehicle_state(0)
     assert end["alt"] == 0.0 and end["mode"] == "LAND"
     # it brakes (8 m/s at the tilt or acceleration limit) and holds that point on the way down
@@ -211,13 +220,18 @@ def test_offboard_during_takeoff_flies_at_once_and_stays_offboard(make):
     c = Client(port_of(emu))
     assert c.command(400, 1) == 0
     assert c.command(22, *([math.nan] * 7)) == 0
-    wait_for(emu, lambda: emu.vehicle_state(0)["alt"] > 2.0, 5.0, c)
+    # the stream PX4 needs before OFFBOARD (TAKEOFF ignores it) runs while the climb passes 2 m, so that OFFBOARD is
+    # asked for the moment it does: the climb's last 18 m take only 0.7 s of wall time at speed 10, which a stall of
+    # a busy host between "above 2 m" and the mode switch would otherwise eat
+    fly_until(c, emu, lambda: emu.vehicle_state(0)["alt"] > 2.0, 30.0, mask=VEL_YAWRATE, vn=15.0)
     assert emu.vehicle_state(0)["mode"] == "TAKEOFF"
-    enter_setpoint_mode(c, "px4", mask=VEL_YAWRATE, vn=15.0)
+    assert c.command(176, 1, 6) == 0
     climb_alt = emu.vehicle_state(0)["alt"]
     assert climb_alt < 19.0  # still well below the 20 m takeoff altitude
-    fly_until(c, emu, lambda: emu.vehicle_state(0)["v"] > 14.0, 3.0, mask=VEL_YAWRATE, vn=15.0)
-    c.stream(1.5, mask=VEL_YAWRATE, vn=15.0)  # 15 s emulated: longer than the rest of the climb would have taken
+    fly_until(c, emu, lambda: emu.vehicle_state(0)["v"] > 14.0, 30.0, mask=VEL_YAWRATE, vn=15.0)
+    t_off = emu.emu_time
+    # 15 s emulated (1.5 s of wall time when idle): longer than the rest of the climb would have taken
+    assert c.stream_until(lambda: emu.emu_time >= t_off + 15.0, 30.0, mask=VEL_YAWRATE, vn=15.0)
     st = emu.vehicle_state(0)
     assert st["mode"] == "OFFBOARD" and st["v"] == pytest.approx(15.0, abs=0.05)
     assert st["alt"] == pytest.approx(climb_alt, abs=0.5)  # vz = 0: the altitude where OFFBOARD took over
@@ -232,6 +246,7 @@ def test_takeoff_is_refused_in_the_air(make, flavour):
     alt = take_off(c, flavour, emu)
     refused = mavutil.mavlink.MAV_RESULT_DENIED if flavour == "px4" else mavutil.mavlink.MAV_RESULT_FAILED
     assert c.command(22, 0, 0, 0, 0, 0, 0, 80.0) == refused
+    c.idle_until(lambda: any("Takeoff denied" in t for t in c.texts), 10.0)  # sent with the ACK, read a moment later
     c.idle(0.3)
     assert emu.vehicle_state(0)["alt"] == pytest.approx(alt) and any("Takeoff denied" in t for t in c.texts)
     c.close()
@@ -250,7 +265,7 @@ def test_a_setpoint_below_the_ground_is_clamped_to_it_and_said_so(make):
     for _ in range(5):
         send()
     assert c.command(176, 1, 6) == 0
-    end = time.monotonic() + 5
+    end = time.monotonic() + 30  # only bounds a failure: the descent takes emulated time, which a busy host stretches
     while emu.vehicle_state(0)["alt"] > 0.0:
         assert time.monotonic() < end, emu.vehicle_state(0)
         send()
@@ -293,6 +308,8 @@ def test_wind_hold_is_rejected_by_the_multirotor_and_carries_the_unicycle(make):
     take_off(c, "px4", emu)
     enter_setpoint_mode(c, "px4", mask=VEL_YAWRATE, vn=12.0)
     c.stream(0.2, mask=VEL_YAWRATE, vn=12.0)
+    # at 12 m/s (0.07 s of wall time when idle: streamed on until then, a busy host stretches the emulated time)
+    assert c.stream_until(lambda: abs(emu.vehicle_state(0)["v"] - 12.0) < 1e-3, 30.0, mask=VEL_YAWRATE, vn=12.0)
     lp = c.recv(("LOCAL_POSITION_NED",))
     st = emu.vehicle_state(0)
     # ground velocity = airspeed along the heading + the wind
@@ -324,11 +341,16 @@ def test_tracking_compensation_cancels_the_velocity_lag(make):
     tau, u, psi = 0.6, 2.0, math.pi / 2  # world heading north: NED velocity (v, 0)
     errors = {}
     for comp in (0.0, tau):
-        emu = make(flavour="px4", vehicles=1, velocity_tau=tau, telemetry_hz=50.0, speed=2.0, **MR)
+        # speed 1: this thread closes the loop in wall time, and a stall of it on a busy host costs the compensated
+        # loop in proportion to the speed (seen at speed 2: 0.26 m/s behind, against the bound of about 0.39)
+        emu = make(flavour="px4", vehicles=1, velocity_tau=tau, telemetry_hz=50.0, speed=1.0, **MR)
         c = Client(port_of(emu))
+        # a quick climb: at speed 1 the default 2.5 m/s to 20 m would take 8 s of wall time
+        c.m.mav.param_set_send(1, 1, b"MPC_TKO_SPEED", 10.0, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        c.recv(("PARAM_VALUE",), cond=lambda p: p.param_id == "MPC_TKO_SPEED")
         take_off(c, "px4", emu)
         enter_setpoint_mode(c, "px4", mask=VEL_YAWRATE, vn=10.0)
-        c.stream(1.5, mask=VEL_YAWRATE, vn=10.0)  # 3 s emulated: settled at 10 m/s
+        c.stream(3.0, mask=VEL_YAWRATE, vn=10.0)  # 3 s emulated: settled at 10 m/s
         lp = c.recv(("LOCAL_POSITION_NED",))
         t0 = t_next = lp.time_boot_ms / 1000.0
         v0 = math.hypot(lp.vx, lp.vy)

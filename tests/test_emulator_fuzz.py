@@ -75,13 +75,14 @@ def test_fuzz_is_dropped_counted_and_telemetry_stays_true(flavour):
             while gcs.recv_match(blocking=False) is not None:
                 pass
             gcs.mav.command_long_send(1, 1, cmd, 0, *(list(p) + [0.0] * (7 - len(p))))
-            return gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=3, condition=f"COMMAND_ACK.command=={cmd}")
+            # answered at once: 10 s only bounds a failure on a busy host
+            return gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=10, condition=f"COMMAND_ACK.command=={cmd}")
 
         assert command(400, 1).result == 0
         if flavour == "ardupilot":
             assert command(176, 1, 4).result == 0
         assert command(22, *([math.nan] * 6), 0.0).result == 0
-        end = time.monotonic() + 5
+        end = time.monotonic() + 30  # the climb: 1 s of wall time when idle, stretched on a busy host
         while emu.vehicle_state(0)["landed_state"] != 2:
             assert time.monotonic() < end
             time.sleep(0.05)
@@ -120,9 +121,10 @@ def test_fuzz_is_dropped_counted_and_telemetry_stays_true(flavour):
             attacker.sendto(data, ("127.0.0.1", port))
             sent_wrong_target += data in wrong_target
             if k % 50 == 49:
-                # let the emulator read the burst before the next (up to 2 s): a starved emulator thread would
-                # otherwise let the socket's buffer overflow, and the kernel, not the emulator, would drop the rest
-                deadline = time.monotonic() + 2.0
+                # let the emulator read the burst before the next (up to 10 s, at once when idle): a starved emulator
+                # thread would otherwise let the socket's buffer overflow, and the kernel, not the emulator, would drop
+                # the rest
+                deadline = time.monotonic() + 10.0
                 while emu.counters()["datagrams"] < read_before + k + 1 and time.monotonic() < deadline:
                     time.sleep(0.005)
         attacker.close()
@@ -143,7 +145,7 @@ def test_fuzz_is_dropped_counted_and_telemetry_stays_true(flavour):
         assert command(512, 242).result == 0
         while gcs.recv_match(blocking=False) is not None:
             pass
-        lp = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=3)
+        lp = gcs.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=10)
         x, y, _, alt = ned_to_world(lp.x, lp.y, lp.z, 0.0)
         truth = emu.vehicle_state(0)
         assert (x, y, alt) == pytest.approx((truth["x"], truth["y"], truth["alt"]), abs=1e-3)

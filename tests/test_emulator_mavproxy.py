@@ -89,7 +89,7 @@ def test_mavproxy_sets_guided_and_a_parameter(emulator, tmp_path):
         assert emulator.vehicle_state(0)["mode"] == "GUIDED"
         mp.expect("Received", timeout=25.0)
         mp.send("param set GUID_TIMEOUT 2.5")
-        end = time.monotonic() + 5
+        end = time.monotonic() + 15  # at once when idle; MAVProxy and the emulator may both be starved on a busy host
         while emulator.sessions[0].vehicle.params["GUID_TIMEOUT"] != pytest.approx(2.5):
             assert time.monotonic() < end, "PARAM_SET never arrived"
             time.sleep(0.05)

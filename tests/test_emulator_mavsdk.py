@@ -82,7 +82,8 @@ async def test_mavsdk_flies_offboard_body_velocity(flavour, url_kind):
             a = await first(tel.subscribe_attitude_euler())
             vel = await first(tel.subscribe_velocity_ned())
             a_after = await first(tel.subscribe_attitude_euler())
-            await asyncio.sleep(0.3)
+            t_emu = emu.emu_time  # 1.5 s emulated more (0.3 s of wall time when idle, longer on a busy host)
+            await wait_until(lambda: emu.emu_time >= t_emu + 1.5)
             b = await first(tel.subscribe_attitude_euler())
             assert speed(vel) == pytest.approx(FORWARD, abs=0.05)
             assert abs(vel.down_m_s) < 0.01
@@ -100,7 +101,7 @@ async def test_mavsdk_flies_offboard_body_velocity(flavour, url_kind):
             await off.stop()
             await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD)
             assert emu.vehicle_state(0)["mode"] == ("HOLD" if flavour == "px4" else "BRAKE")
-            await wait_until(lambda: emu.vehicle_state(0)["v"] == 0.0, timeout=3.0)  # braked to a hover
+            await wait_until(lambda: emu.vehicle_state(0)["v"] == 0.0, timeout=15.0)  # braked to a hover
             assert emu.vehicle_state(1)["armed"] is False  # the other vehicle was not touched
     finally:
         emu.stop()
@@ -137,15 +138,16 @@ async def test_mavsdk_multirotor_offboard_during_takeoff_hover_rtl_and_land(flav
             await off.start()
             await first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD)
             alt_then = emu.vehicle_state(0)["alt"]
-            await wait_until(lambda: emu.vehicle_state(0)["v"] > FORWARD - 0.1, timeout=5.0)
-            await asyncio.sleep(2.0)  # 10 s emulated: the climb to 20 m would have ended long ago
+            await wait_until(lambda: emu.vehicle_state(0)["v"] > FORWARD - 0.1, timeout=15.0)
+            t_emu = emu.emu_time  # 10 s emulated (2 s of wall time when idle): the climb to 20 m would have ended long ago
+            await wait_until(lambda: emu.emu_time >= t_emu + 10.0, timeout=30.0)
             st = emu.vehicle_state(0)
             assert st["mode"] == ("OFFBOARD" if flavour == "px4" else "GUIDED")
             assert st["v"] == pytest.approx(FORWARD, abs=0.05) and st["alt"] == pytest.approx(alt_then, abs=1.0)
             assert (await first(tel.subscribe_flight_mode())) == FlightMode.OFFBOARD
 
             await off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
-            await wait_until(lambda: emu.vehicle_state(0)["v"] < 0.05, timeout=5.0)
+            await wait_until(lambda: emu.vehicle_state(0)["v"] < 0.05, timeout=15.0)
             a = emu.vehicle_state(0)
             await asyncio.sleep(0.4)
             b = emu.vehicle_state(0)

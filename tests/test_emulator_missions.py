@@ -25,7 +25,7 @@ def item(seq: int, command: int = M.MAV_CMD_NAV_WAYPOINT, mission_type: int = 0,
     return (1, 1, seq, GLOBAL_REL, command, 0, 1, 0.0, 0.0, 0.0, 0.0, int(lat * 1e7), int(lon * 1e7), alt, mission_type)
 
 
-def ack_of(c: Client, mission_type: int, timeout: float = 3.0):
+def ack_of(c: Client, mission_type: int, timeout: float = 10.0):  # answered at once; the bound is for a busy host
     return c.recv(("MISSION_ACK",), timeout, cond=lambda a: a.mission_type == mission_type)
 
 
@@ -103,11 +103,11 @@ def test_refusals_are_answered_with_the_reason(make):
 def test_a_silent_uploader_is_asked_again_then_cancelled(make):
     emu = make(flavour="ardupilot", vehicles=1)
     c = Client(port_of(emu))
+    t0 = time.monotonic()  # before the COUNT goes out: the emulator may read it before this thread runs on
     c.m.mav.mission_count_send(1, 1, 2, 0)
-    t0 = time.monotonic()
     first = c.recv(("MISSION_REQUEST_INT",))
     assert first.seq == 0
-    again = c.recv(("MISSION_REQUEST_INT",), timeout=3.0)
+    again = c.recv(("MISSION_REQUEST_INT",))
     assert again.seq == 0 and time.monotonic() - t0 >= 0.4  # re-requested after REQUEST_RETRY_S of silence
     ack = ack_of(c, 0, timeout=10.0)
     assert ack.type == M.MAV_MISSION_OPERATION_CANCELLED and emu.sessions[0].missions.upload is None

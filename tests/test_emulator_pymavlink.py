@@ -35,7 +35,9 @@ class Client:
         self.seen: set[str] = set()
         self.m.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
 
-    def recv(self, types, timeout=3.0, cond=lambda m: True):
+    # 10 s: what is awaited comes at once or within a heartbeat period (1 s of wall time) on an idle machine; the
+    # deadline only bounds a failure, and a loaded CI host may stall the emulator thread or this one for seconds
+    def recv(self, types, timeout=10.0, cond=lambda m: True):
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             msg = self.m.recv_match(blocking=True, timeout=0.1)
@@ -71,6 +73,26 @@ class Client:
         while time.monotonic() < end:
             self.drain()
             time.sleep(0.02)
+
+    def stream_until(self, cond, seconds: float, **sp) -> bool:
+        """stream() until cond() holds (True) or `seconds` of wall time pass (False): for what takes emulated time while
+        the setpoint stream stays alive."""
+        end = time.monotonic() + seconds
+        while not cond():
+            if time.monotonic() >= end:
+                return False
+            self.setpoint(**sp)
+            self.drain()
+            time.sleep(0.05)
+        return True
+
+    def said(self, cond, timeout: float = 10.0) -> str:
+        """The first STATUSTEXT (read so far, or arriving within `timeout`) whose text satisfies cond: a text the vehicle
+        sent while the test was draining the socket is in self.texts already."""
+        for text in self.texts:
+            if cond(text):
+                return text
+        return self.recv(("STATUSTEXT",), timeout, cond=lambda t: cond(t.text)).text
 
     def idle_until(self, cond, seconds: float) -> bool:
         """idle() until cond() holds (True) or `seconds` of wall time pass (False): for what takes emulated time, which
@@ -126,7 +148,9 @@ def take_off(c: Client, flavour: str, emu, i=0):
         assert c.command(22, 0, 0, 0, 0, 0, 0, 0) == 0
     else:
         assert c.command(22, *([math.nan] * 7)) == 0
-    deadline = time.monotonic() + 5
+    # the climb to 20 m: 8 s emulated (0.8 s of wall time at speed 10), which a busy machine stretches (the emulator
+    # slips); the deadline only bounds a failure
+    deadline = time.monotonic() + 30
     while emu.vehicle_state(i)["landed_state"] != mavutil.mavlink.MAV_LANDED_STATE_IN_AIR:
         assert time.monotonic() < deadline, emu.vehicle_state(i)
         time.sleep(0.05)
@@ -138,8 +162,9 @@ def enter_setpoint_mode(c: Client, flavour: str, **sp):
     assert c.command(176, 1, 6) == 0 if flavour == "px4" else c.command(176, 1, AP_GUIDED) == 0
 
 
-def stream_until_episode_end(emu, clients, seconds: float = 4.0):
-    """Keep every client's velocity setpoint stream alive until the episode ends (or time runs out)."""
+def stream_until_episode_end(emu, clients, seconds: float = 30.0):
+    """Keep every client's velocity setpoint stream alive until the episode ends (or time runs out: a bound of wall
+    time far above the few emulated seconds of these episodes, which a busy machine stretches)."""
     end = time.monotonic() + seconds
     while not emu.episode.finished and time.monotonic() < end:
         for c in clients:
@@ -212,12 +237,15 @@ def test_velocity_yaw_rate_setpoint_flies_the_contract(make, flavour):
     take_off(c, flavour, emu)
     yaw_rate = 0.3  # rad/s NED, a right turn: omega = -0.3
     enter_setpoint_mode(c, flavour, mask=VEL_YAWRATE, vn=15.0, yaw_rate=yaw_rate)
-    c.stream(0.4, mask=VEL_YAWRATE, vn=15.0, yaw_rate=yaw_rate)  # 4 s emulated: the speed has settled at 15
+    # until the speed has settled at 15 (10 -> 15 m/s: 1.7 s emulated, 0.2 s of wall time unless the machine is busy)
+    assert c.stream_until(lambda: abs(emu.vehicle_state(0)["v"] - 15.0) < 1e-3, 30.0, mask=VEL_YAWRATE, vn=15.0,
+                          yaw_rate=yaw_rate), emu.vehicle_state(0)
     for _ in range(5):
         c.setpoint(mask=VEL_YAWRATE, vn=15.0, yaw_rate=yaw_rate)
     c.drain()
     a = sample(c)
-    c.stream(0.1, mask=VEL_YAWRATE, vn=15.0, yaw_rate=yaw_rate)
+    # 1 s emulated of the turn (0.1 s of wall time when idle), measured on the emulator's clock, not the test's
+    assert c.stream_until(lambda: emu.emu_time >= a[0] + 1.0, 30.0, mask=VEL_YAWRATE, vn=15.0, yaw_rate=yaw_rate)
     b = sample(c)
     assert a[3] == pytest.approx(15.0, abs=0.01) and b[3] == pytest.approx(15.0, abs=0.01)
     pred = predict(a[1:], b[0] - a[0], lambda s: (0.0, -yaw_rate))
@@ -238,7 +266,8 @@ def test_acceleration_yaw_rate_setpoint_flies_the_contract(make, flavour):
     enter_setpoint_mode(c, flavour, **sp)
     c.drain()
     a = sample(c)
-    c.stream(0.15, **sp)
+    # 1.5 s emulated of it (0.15 s of wall time when idle), measured on the emulator's clock, not the test's
+    assert c.stream_until(lambda: emu.emu_time >= a[0] + 1.5, 30.0, **sp)
     b = sample(c)
     direction = math.atan2(north, east)
     pred = predict(a[1:], b[0] - a[0], lambda s: (acc * math.cos(direction - s[3]), -yaw_rate))
@@ -252,14 +281,34 @@ def test_px4_offboard_loss_fails_over_to_hold(make):
     c = Client(port_of(emu))
     take_off(c, "px4", emu)
     enter_setpoint_mode(c, "px4", mask=VEL_YAWRATE, vn=12.0)
+    # flying OFFBOARD on the live stream: streamed on until a physics tick has flown it (on a busy machine that may
+    # take longer than any fixed wait)
+    assert c.stream_until(lambda: emu.vehicle_state(0)["v"] >= limits_for(LEADER).v_min, 30.0, mask=VEL_YAWRATE,
+                          vn=12.0), emu.vehicle_state(0)
+    assert emu.vehicle_state(0)["mode"] == "OFFBOARD"
+    # the failsafe's own account, tick by tick: how long the stream had been silent (its wall clock) and the mode
+    # after the tick. The test's clock would also count its own stalls and the emulator's late wakes on a busy host.
+    veh, ticks = emu.sessions[0].vehicle, []
+    tick = veh.tick
+
+    def spy(*args):
+        guidance = tick(*args)
+        ticks.append((args[-1] - veh.setpoint_wall, veh.mode))  # args[-1]: the tick's wall time
+        return guidance
+
+    veh.tick = spy
     c.setpoint(mask=VEL_YAWRATE, vn=12.0)
     t0 = time.monotonic()  # the last setpoint: COM_OF_LOSS_T = 1 s of wall time from here
-    time.sleep(0.05)
-    assert emu.vehicle_state(0)["mode"] == "OFFBOARD" and emu.vehicle_state(0)["v"] >= limits_for(LEADER).v_min
-    c.recv(("HEARTBEAT",), timeout=3.0, cond=lambda h: h.custom_mode == PX4_HOLD)
-    assert 0.8 < time.monotonic() - t0 < 2.5
+    c.recv(("HEARTBEAT",), cond=lambda h: h.custom_mode == PX4_HOLD)
+    assert time.monotonic() - t0 > 0.8  # not before the stream was lost
+    seen = list(ticks)
+    held = next(k for k, (_, mode) in enumerate(seen) if mode == "HOLD")
+    # every tick while the stream was live flew OFFBOARD; the first to find it silent for more than
+    # COM_OF_LOSS_T switched to HOLD
+    assert all(silent <= veh.stream_timeout and mode == "OFFBOARD" for silent, mode in seen[:held]), seen
+    assert seen[held][0] > veh.stream_timeout == 1.0, seen[held]
     assert any("Failsafe" in t for t in c.texts)
-    assert c.idle_until(lambda: emu.vehicle_state(0)["v"] == 0.0, 5.0), emu.vehicle_state(0)  # braked to a hover
+    assert c.idle_until(lambda: emu.vehicle_state(0)["v"] == 0.0, 30.0), emu.vehicle_state(0)  # braked to a hover
     assert emu.vehicle_state(0)["mode"] == "HOLD"
 
 
@@ -271,8 +320,9 @@ def test_ardupilot_guided_timeout_brakes_in_guided(make):
     assert echo.param_value == pytest.approx(0.5)
     take_off(c, "ardupilot", emu)
     c.stream(0.3, mask=VEL_YAWRATE, vn=12.0)
-    assert emu.vehicle_state(0)["v"] >= 10.0
-    assert c.idle_until(lambda: emu.vehicle_state(0)["v"] == 0.0, 5.0), emu.vehicle_state(0)  # braked...
+    # flown from the next tick on: streamed on until one shows it (a busy host may not have ticked in 0.3 s)
+    assert c.stream_until(lambda: emu.vehicle_state(0)["v"] >= 10.0, 30.0, mask=VEL_YAWRATE, vn=12.0)
+    assert c.idle_until(lambda: emu.vehicle_state(0)["v"] == 0.0, 30.0), emu.vehicle_state(0)  # braked...
     st = emu.vehicle_state(0)
     assert st["mode"] == "GUIDED"  # ...in GUIDED, as ArduPilot's guided timeout does
     assert any("timed out" in t for t in c.texts)
@@ -312,8 +362,8 @@ def test_episode_clock_waits_for_every_vehicle_then_truncates(make, tmp_path):
     lines = [json.loads(x) for x in log.read_text().splitlines()]
     assert lines[0]["type"] == "header" and lines[0]["goal"] == emu.ready_info["goal"]
     assert lines[-1] == json.loads(json.dumps(recs[-1]))
-    for c in clients:
-        c.recv(("STATUSTEXT",), timeout=2.0, cond=lambda t: t.text.startswith("EPISODE END: truncated"))
+    for c in clients:  # (read already if it came while the stream was drained)
+        c.said(lambda text: text.startswith("EPISODE END: truncated"))
 
 
 def test_leader_flown_into_an_obstacle_ends_the_episode(make):
@@ -327,11 +377,9 @@ def test_leader_flown_into_an_obstacle_ends_the_episode(make):
     n = math.hypot(dx, dy)
     sp = dict(mask=VEL_TRACK, vn=20.0 * dy / n, ve=20.0 * dx / n)
     enter_setpoint_mode(c, "px4", **sp)
-    end = time.monotonic() + 4
-    while not emu.episode.finished and time.monotonic() < end:
-        c.stream(0.05, **sp)
+    c.stream_until(lambda: emu.episode.finished, 30.0, **sp)  # a few emulated seconds, which a busy host stretches
     assert emu.truth_records[-1]["outcome"] == LEADER_COLLISION
-    c.recv(("STATUSTEXT",), timeout=2.0, cond=lambda t: "leader_collision" in t.text)
+    c.said(lambda text: "leader_collision" in text)  # (read already if it came while the stream was drained)
 
 
 def test_flying_start_puts_every_vehicle_at_its_spawn_state(make):
@@ -357,6 +405,10 @@ def test_setpoints_that_are_not_emulated_are_counted_and_said_once(make):
     before = emu.counters()["rejected"]
     for _ in range(3):
         c.m.mav.set_position_target_global_int_send(0, 1, 1, 6, 3576, 473977420, 85455940, 20.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    # until all three are read and the text is in (a busy host may take longer than any fixed wait), then a moment
+    # more in which a second text would arrive
+    c.idle_until(lambda: emu.counters()["rejected"] - before >= 3 and "SET_POSITION_TARGET_GLOBAL_INT is not emulated"
+                 in c.texts, 30.0)
     c.idle(0.3)
     assert emu.counters()["rejected"] - before == 3
     assert sum(t == "SET_POSITION_TARGET_GLOBAL_INT is not emulated" for t in c.texts) == 1

@@ -27,7 +27,12 @@ def client(port: int, key: bytes | None):
     return m
 
 
-def ack(m, cmd, sysid=1, timeout=1.5):
+# an answered command is answered at once: 10 s only bounds a failure on a busy host. A refused one is never answered,
+# and its callers wait REFUSED_S for nothing (a busy host can only make that check pass, never fail)
+REFUSED_S = 1.5
+
+
+def ack(m, cmd, sysid=1, timeout=10.0):
     while m.recv_match(blocking=False) is not None:
         pass
     m.mav.command_long_send(sysid, 1, cmd, 0, 1, 0, 0, 0, 0, 0, 0)
@@ -48,23 +53,25 @@ def test_signed_accepted_unsigned_and_wrong_key_rejected(key_files):
         ports = [v["bind_port"] for v in emu.ready_info["vehicles"]]
         key1 = bytes.fromhex(KEY_HEX)
         good = client(ports[0], key1)
-        hb = good.recv_match(type="HEARTBEAT", blocking=True, timeout=3)
+        hb = good.recv_match(type="HEARTBEAT", blocking=True, timeout=10)  # one a second of wall time
         assert hb is not None and good.mav.signing.goodsig_count > 0  # telemetry arrives signed with our key
         a = ack(good, 400)
         assert a is not None and a.result == 0 and emu.vehicle_state(0)["armed"]
 
         before = emu.counters()["signature_rejected"]
         unsigned = client(ports[0], None)
-        assert ack(unsigned, 512) is None  # refused: no ACK at all
+        assert ack(unsigned, 512, timeout=REFUSED_S) is None  # refused: no ACK at all
         wrong = client(ports[0], hashlib.sha256(b"not the key").digest())
-        assert ack(wrong, 512) is None
-        time.sleep(0.1)
+        assert ack(wrong, 512, timeout=REFUSED_S) is None
+        deadline = time.monotonic() + 10  # read at once when idle; a busy host may take longer than any fixed wait
+        while emu.counters()["signature_rejected"] - before < 4 and time.monotonic() < deadline:
+            time.sleep(0.02)
         assert emu.counters()["signature_rejected"] - before == 4  # two heartbeats and two commands
 
         # the {sysid} key file gives vehicle 2 its own key (a passphrase, hashed as MAVProxy does)
         key2 = load_key(key_files.replace("{sysid}", "2"))
         assert key2 == hashlib.sha256(b"a passphrase for vehicle two").digest()
-        assert ack(client(ports[1], key1), 400, sysid=2) is None
+        assert ack(client(ports[1], key1), 400, sysid=2, timeout=REFUSED_S) is None
         a = ack(client(ports[1], key2), 400, sysid=2)
         assert a is not None and a.result == 0
     finally:
@@ -76,7 +83,7 @@ def test_allow_unsigned_lets_mavsdk_fly_but_not_a_bad_signature(key_files):
                    signing_key=key_files, allow_unsigned=True).start()
     try:
         port = emu.ready_info["vehicles"][0]["bind_port"]
-        assert ack(client(port, hashlib.sha256(b"not the key").digest()), 400) is None  # still refused
+        assert ack(client(port, hashlib.sha256(b"not the key").digest()), 400, timeout=REFUSED_S) is None  # still refused
 
         async def mavsdk_arms():
             from mavsdk.asyncio import ComponentType, Configuration, Mavsdk

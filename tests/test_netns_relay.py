@@ -43,7 +43,16 @@ class Receiver:
             sent = int.from_bytes(data[5:13], "little")
             self.got.append((data[0], int.from_bytes(data[1:5], "little"), (time.monotonic_ns() - sent) / 1e9))
 
-    def until_quiet(self, quiet_s: float = 0.5) -> list[tuple[int, int, float]]:
+    def until_quiet(self, quiet_s: float = 0.5, at_least: int = 0) -> list[tuple[int, int, float]]:
+        """What came until nothing more did for quiet_s, once at least `at_least` are in (within 30 s: a relay stalled
+        on a busy host may pass them on later than quiet_s)."""
+        return self.until(lambda got: len(got) >= at_least, quiet_s)
+
+    def until(self, done, quiet_s: float = 0.0, timeout_s: float = 30.0) -> list[tuple[int, int, float]]:
+        """What came until done(got) held (or timeout_s passed), and then until nothing more did for quiet_s."""
+        deadline = time.monotonic() + timeout_s
+        while not done(self.got) and time.monotonic() < deadline:
+            time.sleep(0.01)
         n = -1
         while n != len(self.got):
             n = len(self.got)
@@ -51,6 +60,29 @@ class Receiver:
         self.running = False
         self.thread.join(2)
         return list(self.got)
+
+
+def counters(relay: Relay, direction: str = "to_router") -> dict:
+    return relay.stats()["links"]["v1"][direction]
+
+
+def pace(relay: Relay, n: int, direction: str = "to_router") -> None:
+    """After every 50th datagram, until the relay has read them all (at once when idle, within 10 s): a relay thread
+    starved on a busy host would otherwise let its socket's buffer overflow, and the kernel would drop datagrams the
+    relay never saw."""
+    if n % 50 == 49:
+        deadline = time.monotonic() + 10.0
+        while counters(relay, direction)["seen"] < n + 1 and time.monotonic() < deadline:
+            time.sleep(0.002)
+
+
+def all_delivered(relay: Relay, n: int, direction: str = "to_router"):
+    """done() of Receiver.until: the relay has read all n datagrams, none is waiting in its queue, and every one it
+    sent has arrived (counted as sent once the send returned: on loopback the datagram is in the receiver's buffer)."""
+    def done(got) -> bool:
+        c = counters(relay, direction)
+        return c["seen"] == n and c["sent"] + c["dropped"] + c["send_errors"] == n and len(got) >= c["sent"]
+    return done
 
 
 @pytest.fixture
@@ -79,38 +111,42 @@ def relay_link():
 
 
 def test_loss_hits_the_best_effort_class_only_and_the_delay_is_in_vehicle_time(relay_link):
-    relay, router, client = relay_link(Impairment(loss=0.3, delay_ms=100.0), time_scale=0.5)  # --speed 2
+    # 1 s of vehicle time at --speed 2: 0.5 s of wall time, where 1 s would be the delay taken as wall time; a busy
+    # host delays datagrams beyond their due time by far less than the 0.25 s that tells the two apart
+    relay, router, client = relay_link(Impairment(loss=0.3, delay_ms=1000.0), time_scale=0.5)
     rx = Receiver(router)
     for n in range(600):
         client.send(_datagram(BEST_EFFORT if n % 3 else RELIABLE, n))
+        pace(relay, n)
         time.sleep(0.0005)
-    got = rx.until_quiet()
+    got = rx.until(all_delivered(relay, 600))
     be = [g for g in got if g[0] == BEST_EFFORT]
     rel = [g for g in got if g[0] == RELIABLE]
     assert 0.62 < len(be) / 400 < 0.78, len(be)  # 30 % lost (binomial sd 2.3 %)
     assert [g[1] for g in rel] == list(range(0, 600, 3))  # every reliable one, in order
     delays = [g[2] for g in got]
-    assert 0.048 < min(delays) and statistics.median(delays) < 0.1, (min(delays), statistics.median(delays))
+    assert 0.498 < min(delays) and statistics.median(delays) < 0.75, (min(delays), statistics.median(delays))
     c = relay.stats()["links"]["v1"]["to_router"]
     assert c["seen"] == 600 and c["reliable"] == 200 and c["dropped"] == 400 - len(be)
 
 
 def test_jitter_and_reorder_reorder_best_effort_datagrams_never_reliable_ones(relay_link):
-    # a delay far above any scheduling hiccup, so that "went at once" (< 100 ms) and "waited" (>= 270 ms) cannot mix
-    # on a loaded machine, where a thread may sleep tens of milliseconds late
-    relay, router, client = relay_link(Impairment(delay_ms=300.0, jitter_ms=30.0, reorder=0.2))
+    # a delay far above any scheduling hiccup, so that "went at once" (< 0.5 s) and "waited" (>= 0.97 s) cannot mix
+    # on a loaded machine, where a thread may be stalled for a good part of a second
+    relay, router, client = relay_link(Impairment(delay_ms=1000.0, jitter_ms=30.0, reorder=0.2))
     rx = Receiver(router)
     for n in range(400):
         client.send(_datagram(BEST_EFFORT if n % 2 else RELIABLE, n))
+        pace(relay, n)
         time.sleep(0.001)
-    got = rx.until_quiet()
+    got = rx.until(all_delivered(relay, 400))
     be = [g[1] for g in got if g[0] == BEST_EFFORT]
     rel = [g[1] for g in got if g[0] == RELIABLE]
     assert sorted(be) == list(range(1, 400, 2)) and be != sorted(be)  # all there, not in order
     assert rel == list(range(0, 400, 2))
-    fast = [g for g in got if g[0] == BEST_EFFORT and g[2] < 0.1]
-    assert 20 <= len(fast) <= 65, len(fast)  # about 20 % skipped the delay (reorder), the rest waited 270..330 ms
-    assert all(g[2] >= 0.27 for g in got if g[0] == BEST_EFFORT and g[2] >= 0.1)
+    fast = [g for g in got if g[0] == BEST_EFFORT and g[2] < 0.5]
+    assert 20 <= len(fast) <= 65, len(fast)  # about 20 % skipped the delay (reorder), the rest waited 970..1030 ms
+    assert all(g[2] >= 0.97 for g in got if g[0] == BEST_EFFORT and g[2] >= 0.5)
     assert relay.stats()["links"]["v1"]["to_router"]["reordered"] == len(fast)
 
 
@@ -121,8 +157,9 @@ def test_the_way_back_is_impaired_too(relay_link):
     rx = Receiver(client)
     for n in range(400):
         router.sendto(_datagram(BEST_EFFORT, n), upstream)
+        pace(relay, n, "to_host")
         time.sleep(0.0005)
-    got = rx.until_quiet()
+    got = rx.until(all_delivered(relay, 400, "to_host"))
     assert 0.4 < len(got) / 400 < 0.6, len(got)
     assert min(g[2] for g in got) > 0.019
     assert relay.stats()["links"]["v1"]["to_host"]["dropped"] == 400 - len(got)
@@ -141,19 +178,21 @@ def test_the_relay_process_switches_on_and_off_by_signal(tmp_path):
         assert json.loads(p.stdout.readline())["event"] == "ready"
         client.connect(("127.0.0.1", port))
 
-        def burst() -> int:
+        def burst(expect: int) -> int:
+            """How many of 50 came through: read until `expect` are in (a relay process stalled on a busy host may
+            pass them on late), then until none more came for 0.4 s."""
             rx = Receiver(router)
             for n in range(50):
                 client.send(_datagram(BEST_EFFORT, n))
-            return len(rx.until_quiet(0.4))
+            return len(rx.until_quiet(0.4, at_least=expect))
 
-        assert burst() == 50  # a pass-through until switched on (impair_from = "mission")
-        p.send_signal(signal.SIGUSR1)
+        assert burst(50) == 50  # a pass-through until switched on (impair_from = "mission")
+        p.send_signal(signal.SIGUSR1)  # handled before the relay reads what is sent after it, however late it runs
         time.sleep(0.2)
-        assert burst() == 0  # loss 1.0
+        assert burst(0) == 0  # loss 1.0
         p.send_signal(signal.SIGUSR2)
         time.sleep(0.2)
-        assert burst() == 50
+        assert burst(50) == 50
     finally:
         p.terminate()
         p.wait(10)

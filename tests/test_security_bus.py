@@ -134,9 +134,12 @@ def test_forged_samples_are_refused_by_reason_and_genuine_ones_keep_arriving(sig
         "sender_key": (obs_key("sec", 1), follower_key.seal(obs_key("sec", 1), encode_obs(leader_sample(far, 900)))),
         "replay": (obs_key("sec", 1), captured[0]),
     }
-    for key, data in forgeries.values():
-        attacker.put(key, data)
-    wait_for(lambda: all(follower.counters()["dropped"].get(r, 0) >= 1 for r in forgeries), 10, "every refusal")
+    def forge() -> None:  # sent until refused: a best-effort sample may be lost before the attacker's route is up
+        for key, data in forgeries.values():
+            attacker.put(key, data)
+
+    wait_for(lambda: forge() or all(follower.counters()["dropped"].get(r, 0) >= 1 for r in forgeries), 10,
+             "every refusal")
     assert 99 not in follower.teammates and 3 not in follower.teammates
     assert follower.teammates[1].sample.z[0] == 100.0  # only the genuine leader's position was ever taken
     before = follower.teammates[1].sample.seq
@@ -167,7 +170,10 @@ def test_only_the_ground_station_sets_the_mission_and_statuses_are_verified(sign
     assert all(m.state == "active" for m in got)
     gs.publish(Mission(2, "end", (500.0, 480.0)))  # the real ground station keeps control (seq 2 < 2**62)
     wait_for(lambda: got[-1].state == "end", 10, "the real end")
-    buses[3].publish_status({"id": 3, "state": "ready"})
-    attacker.put(status_key("sec", 2), encode_obs(leader_sample(1)))
-    wait_for(lambda: 3 in gs.status and gs.counters()["dropped"].get("unsigned", 0) >= 1, 10, "status verdicts")
+    def statuses() -> None:  # sent until judged, as above
+        buses[3].publish_status({"id": 3, "state": "ready"})
+        attacker.put(status_key("sec", 2), encode_obs(leader_sample(1)))
+
+    wait_for(lambda: statuses() or (3 in gs.status and gs.counters()["dropped"].get("unsigned", 0) >= 1), 10,
+             "status verdicts")
     assert 2 not in gs.status and gs.status[3]["state"] == "ready"

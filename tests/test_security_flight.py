@@ -104,22 +104,23 @@ async def test_spoofed_mission_end_is_ignored_and_the_ground_station_keeps_contr
         end = encode_mission(Mission(2**62, "end", s.goal))
         leader_key = BusAuth.from_key_dir(s.keys, 1).signer
         fake_ground = Signer(GROUND_ID, Ed25519PrivateKey.generate())
-        for _ in range(5):
+        f = s.agents[1]
+
+        def forge() -> None:  # sent until refused five times each: a best-effort sample may be lost on the way
             spy.put(mission_key("sec"), end)
             spy.put(mission_key("sec"), leader_key.seal(mission_key("sec"), end))
             spy.put(mission_key("sec"), fake_ground.seal(mission_key("sec"), end))
-            await asyncio.sleep(0.05)
-        f = s.agents[1]
-        await s.wait(lambda: all(f.bus.counters()["dropped"].get(r, 0) >= 5 for r in ("unsigned", "role", "bad_signature")),
-                     10, "the refusals")
+
+        await s.wait(lambda: forge() or all(f.bus.counters()["dropped"].get(r, 0) >= 5
+                                            for r in ("unsigned", "role", "bad_signature")), 10, "the refusals")
         t_ms = [a.link.state.t_ms for a in s.agents]
         await s.wait(lambda: all(a.link.state.t_ms - t0 >= 2000 for a, t0 in zip(s.agents, t_ms)), 10, "2 s of flight")
         assert all(a.state == State.FLYING for a in s.agents), [a.status() for a in s.agents]
         s.gs.publish(Mission(2, "end", s.goal))  # the real ground station, with its ordinary next seq
         await s.wait(lambda: all(a.state == State.HOLDING for a in s.agents), 30, "HOLDING on the real end")
-        for _ in range(3):
-            spy.put(mission_key("sec"), captured[0])  # the genuine "active" played back: a replay
-        await s.wait(lambda: f.bus.counters()["dropped"].get("replay", 0) >= 3, 10, "the replay refusals")
+        # the genuine "active" played back (until refused three times, as above): a replay
+        await s.wait(lambda: spy.put(mission_key("sec"), captured[0]) or f.bus.counters()["dropped"].get("replay", 0) >= 3,
+                     10, "the replay refusals")
         assert all(a.state == State.HOLDING for a in s.agents)
     finally:
         sub.undeclare()

@@ -2,8 +2,8 @@
 flight controller (HEARTBEAT, SYS_STATUS, LOCAL_POSITION_NED, ATTITUDE, GLOBAL_POSITION_INT, EXTENDED_SYS_STATE at
 50 Hz) never receives an ARM, nor anything else; hundreds of junk senders receive nothing; with MAVLink 2 signing
 the agent itself refuses unsigned, wrongly signed, far-future and replayed frames (and one forged huge timestamp does
-not lock the real vehicle out); a flight-controller reboot is caught within 2 s of wall time and the new boot is
-never commanded."""
+not lock the real vehicle out); a flight-controller reboot is caught within 2 s of wall time of the new boot's first
+exchange with the agent, and the new boot is never commanded."""
 
 from __future__ import annotations
 
@@ -267,11 +267,23 @@ async def test_a_flight_controller_reboot_is_caught_and_never_commanded(outage):
         if outage == "after_link_loss":
             await wait(lambda: agent.state == State.LINK_LOST, 10, "LINK_LOST", agent)
         emu2 = Emulator(world="world5", vehicles=1, bind_ports=[port], send_base=None, speed=SPEED, telemetry_hz=20.0,
-                        seed=6).start()  # the same address and system id, a fresh boot
-        t0 = time.monotonic()  # from the new boot's first moment (building its world is no part of the detection)
-        await wait(lambda: agent.state == State.FC_REBOOT, 5, "FC_REBOOT", agent)
-        detected_s = time.monotonic() - t0
-        assert detected_s <= 2.0, detected_s
+                        seed=6)  # the same address and system id, a fresh boot
+        # from the new boot's first read of the agent (its heartbeat, once a second of wall time: the new boot replies
+        # to whoever talks to it): the test's own polling, and the wait for that heartbeat, would count a busy host's
+        # stalls too
+        heard: list[float] = []
+        read = emu2._on_readable
+
+        def spy(sess, link) -> None:
+            heard.append(time.monotonic())
+            read(sess, link)
+
+        emu2._on_readable = spy
+        emu2.start()
+        await wait(lambda: agent.state == State.FC_REBOOT, 30, "FC_REBOOT", agent)
+        detected_at = next(t for t, _, to, _ in reversed(agent.transitions) if to == State.FC_REBOOT.value)
+        detected_s = detected_at - heard[0]
+        assert 0.0 <= detected_s <= 2.0, detected_s
         assert agent.reason.startswith("flight controller rebooted")
         sent, commands = agent.link.counters.sent_setpoints, agent.link.counters.commands
         t_ms = agent.link.state.t_ms

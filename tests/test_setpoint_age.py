@@ -54,7 +54,9 @@ def test_the_emulator_ages_stamped_setpoints_from_its_own_clock(make):
     c.m.mav.set_position_target_local_ned_send(0, 1, 1, 1, VEL_YAWRATE, 0, 0, 0, 12.0, 0, 0, 0, 0, 0, 0, 0)
     c.m.mav.set_position_target_local_ned_send(lp.time_boot_ms + 60_000, 1, 1, 1, VEL_YAWRATE, 0, 0, 0, 12.0, 0, 0, 0,
                                                0, 0, 0, 0)
-    c.idle(0.3)
+    # until the emulator has read all 22 (0.3 s was once enough; a busy host may take longer than any fixed wait)
+    c.idle_until(lambda: emu.setpoint_ages.summary()["count"] - before[1]["count"] >= 20
+                 and emu.setpoint_ages.summary()["unmatched"] - before[1]["unmatched"] >= 2, 30.0)
     s = emu.setpoint_ages.summary()
     ages = np.repeat(np.arange(emu.setpoint_ages.counts.size) * 5, emu.setpoint_ages.counts - before[0])  # bin edges
     c.close()
