@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
                    and c["episodes"] + len(c.get("errors") or []) == a.episodes and c.get("exit_code") in (0, 1)
                    for c in conds)
 
-    # the conditions the bar reads first, then the loss axis at 50 ms, then the rest
+    # the unimpaired link and the headline condition (20 % loss, 50 ms) first, then the loss axis at 50 ms, then the rest
     grid = [(l_, d) for d in a.delays for l_ in a.losses]
     grid.sort(key=lambda c: (c != (0.0, 0.0), c != (0.2, 50.0), c[1] != 50.0, c[1], c[0]))
     redo = {(float(x.split(":")[0]), float(x.split(":")[1])) for x in a.redo}
@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
                   flush=True)
         doc["sim"] = sim
     doc["conditions"] = conds
-    full = [(l_, d) for d in FULL_DELAYS for l_ in FULL_LOSSES]  # the grid, whatever this run flew
+    full = [(l_, d) for d in FULL_DELAYS for l_ in FULL_LOSSES]  # the full grid (FULL_LOSSES x FULL_DELAYS), whatever this run flew
     doc["missing"] = [{"loss": l_, "delay_ms": d} for l_, d in full if not have(l_, d)]
     doc["complete"] = not doc["missing"]
     jpath.write_text(json.dumps(doc, indent=2))

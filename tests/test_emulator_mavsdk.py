@@ -109,7 +109,7 @@ async def test_mavsdk_flies_offboard_body_velocity(flavour, url_kind):
 
 @pytest.mark.parametrize("flavour", ["px4", "ardupilot"])
 async def test_mavsdk_multirotor_offboard_during_takeoff_hover_rtl_and_land(flavour):
-    """The issue's MAVSDK session on the multirotor airframe: offboard started while the takeoff still climbs flies
+    """A MAVSDK user's session on the multirotor airframe: offboard started while the takeoff still climbs flies
     the body velocity at once and stays OFFBOARD (no HOLD when the climb would have ended); a zero velocity hovers;
     return_to_launch brings it home, down and disarmed; after a second takeoff, land() lands and disarms it."""
     emu = Emulator(flavour=flavour, vehicles=1, bind_base=0, send_base=None, speed=SPEED, telemetry_hz=20,

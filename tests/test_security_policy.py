@@ -77,7 +77,7 @@ def test_a_graph_without_its_metadata_is_refused(tmp_path):
 
 def test_swarm_agent_eval_and_sitl_refuse_a_tampered_folder(tmp_path):
     folder = copy_smoke(tmp_path / "p")
-    edit(folder, lambda m: m.update(max_followers=9), True)  # the edit, digest recomputed to hide it
+    edit(folder, lambda m: m.update(max_followers=9), True)  # an attacker's edit, digest recomputed to hide it
     expect = "max_followers: manifest says 9, the graph says 5"
     agent = subprocess.run([sys.executable, "-m", "swarm_bridge.cli", "--id", "1", "--role", "leader", "--connect",
                             "udpout:127.0.0.1:9", "--policy", str(folder), "--swarm-size", "9", "--insecure-bus"],
