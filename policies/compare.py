@@ -74,7 +74,7 @@ def discover(runs: Path, method: str, allow_incomplete: bool = False) -> dict[st
         policy_dir, ckpt = folder / "policy", folder / "checkpoint.pt"
         record = {"folder": str(folder), "kind": "onnx" if (policy_dir / "manifest.json").is_file() else "checkpoint",
                   "sealed": not ckpt.is_file(),
-                  "algorithm": algorithm, "config": config.get("source"), "run_seed": run_cfg.get("seed"),
+                  "algorithm": algorithm, "config": _config_name(config.get("source")), "run_seed": run_cfg.get("seed"),
                   "updates": counters.get("updates"), "transitions": counters.get("transitions"),
                   "episodes": counters.get("episodes"), "wall_minutes": round(counters.get("wall_s", 0.0) / 60, 1),
                   "max_updates": budget, "complete": complete, "stage": stage,
@@ -84,6 +84,14 @@ def discover(runs: Path, method: str, allow_incomplete: bool = False) -> dict[st
     if not found:
         raise ValueError(f"{runs / method}: no seed*/ run folders (layout: {runs}/{method}/seed<S>/, see docs/methods.md)")
     return found
+
+
+def _config_name(source: str | None) -> str | None:
+    """The training config as the repository names it (configs/train/X.toml): a run records the absolute path it
+    was started with, which is a path on the machine that trained it."""
+    if source and "/configs/" in source:
+        return "configs/" + source.rsplit("/configs/", 1)[1]
+    return source
 
 
 def _run_facts(folder: Path, seed: str) -> tuple[dict, dict, int | None]:

@@ -362,6 +362,13 @@ def test_compare_refuses_a_run_of_another_method_or_an_unfinished_one(runs, tmp_
     assert compare.discover(tmp_path / "u", "maddpg", allow_incomplete=True)["1"]["complete"] is False
 
 
+def test_a_run_config_is_named_as_the_repository_names_it():
+    """A run records the absolute path of its config on the machine that trained it; the comparison reports it as
+    configs/..., and leaves a config from elsewhere as it was given."""
+    assert compare._config_name("/home/ci/clone/configs/train/acmasac_budget.toml") == "configs/train/acmasac_budget.toml"
+    assert compare._config_name("/tmp/x/my_config.toml") == "/tmp/x/my_config.toml" and compare._config_name(None) is None
+
+
 def test_a_sealed_run_is_discovered_as_its_checkpoint_was(runs, tmp_path):
     """scripts/seal_run.sh keeps the exported policy and episodes.csv of a finished run; the comparison reads the
     same budget, counters and algorithm from it as from the checkpoint, and scores its ONNX policy. A policy
