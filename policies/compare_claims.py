@@ -163,8 +163,13 @@ def _excess_claim(text: str, numbers: dict, ac: tuple[float, int], a: tuple[floa
                         f"it is defined (AC-MASAC {r_ac:.0f})."}
     held = bool(excess >= CLAIM_3_HELD_AT)
     return {"id": 3, "claim": text, "held": held, "numbers": numbers,
-            "text": f"{text}: {_verdict(held)}{basis}. The {measure}: AC-MASAC {r_ac:.0f} ({n_ac} seeds), A-MASAC "
-                    f"{r_a:.0f} ({n_a} seeds): {excess:+.0%} (the paper: +82%; held from +41%)."}
+            "text": f"{text}: {_verdict(held)}{basis}. {measure[0].upper()}{measure[1:]}: AC-MASAC {r_ac:.0f} "
+                    f"({_n_seeds(n_ac)}), A-MASAC {r_a:.0f} ({_n_seeds(n_a)}): {excess:+.0%} (the paper: +82%; held "
+                    "from +41%)."}
+
+
+def _n_seeds(n: int) -> str:
+    return f"{n} seed" if n == 1 else f"{n} seeds"
 
 
 def _claim_4(agg: dict, worlds: list[str]) -> dict[str, Any]:

@@ -85,7 +85,8 @@ def plot_training_rewards(doc: dict, path: str | Path, window: int = 50, methods
         end = min(c["transitions"][-1] for c in curves)
         grid = np.linspace(min(c["transitions"][0] for c in curves), end, 300)
         ys = np.stack([_smoothed(c["transitions"], c["return"], grid, window) for c in curves])
-        ax.plot(grid, ys.mean(0), color=color, lw=1.8, label=f"{LABELS[m]} (mean of {len(curves)} seeds)")
+        ax.plot(grid, ys.mean(0), color=color, lw=1.8, label=f"{LABELS[m]} (mean of {len(curves)} seeds)" if len(curves) > 1
+                else f"{LABELS[m]} (1 seed)")
         if len(curves) > 1:
             ax.fill_between(grid, ys.min(0), ys.max(0), color=color, alpha=0.2, label=f"{LABELS[m]} seed min-max")
         first = curves[0]
