@@ -43,7 +43,7 @@ def _seeds(agg: dict, worlds: list[str], *methods: str) -> str:
     """How many training seeds a judgement rests on, e.g. "on 1 training seed of AC-MASAC and 3 of C-MASAC"."""
     counts = [(agg[m][worlds[0]]["sr"]["n"], LABELS[m]) for m in methods]
     (n0, first), rest = counts[0], counts[1:]
-    return f"on {n0} training seed{'s' if n0 != 1 else ''} of {first}" + "".join(f" and {n} of {label}" for n, label in rest)
+    return f"on {_n_seeds(n0, 'training seed')} of {first}" + "".join(f" and {n} of {label}" for n, label in rest)
 
 
 def _claim_1(agg: dict, worlds: list[str]) -> dict[str, Any]:
@@ -168,8 +168,8 @@ def _excess_claim(text: str, numbers: dict, ac: tuple[float, int], a: tuple[floa
                     "from +41%)."}
 
 
-def _n_seeds(n: int) -> str:
-    return f"{n} seed" if n == 1 else f"{n} seeds"
+def _n_seeds(n: int, noun: str = "seed") -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
 def _claim_4(agg: dict, worlds: list[str]) -> dict[str, Any]:

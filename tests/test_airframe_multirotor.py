@@ -33,10 +33,7 @@ def make():
 
 def fly_until(c: Client, emu, cond, seconds: float, **sp) -> None:
     """Stream `sp` until cond() holds (or fail after `seconds` of wall time)."""
-    end = time.monotonic() + seconds
-    while not cond():
-        assert time.monotonic() < end, emu.vehicle_state(0)
-        c.stream(0.05, **sp)
+    assert c.stream_until(cond, seconds, **sp), emu.vehicle_state(0)
 
 
 def heartbeat_while_streaming(c: Client, seconds: float = 10.0, **sp):

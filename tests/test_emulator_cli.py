@@ -6,7 +6,6 @@ file the command lines take (swarm-emulator's world, key and log; swarm-eval's p
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -27,24 +26,15 @@ def start(*args: str) -> tuple[subprocess.Popen, dict]:
 
 
 def wait_for_the_clock(port: int, timeout_s: float = 30.0) -> None:
-    """Say hello to a vehicle until its telemetry shows the emulated clock running (time_boot_ms past 0): a fixed
-    sleep after the banner would be a guess on a busy machine."""
-    os.environ["MAVLINK20"] = "1"
-    from pymavlink.dialects.v20 import ardupilotmega as mav2
+    """Say hello to a vehicle and wait until its telemetry shows the emulated clock running (time_boot_ms past 0): a
+    fixed sleep after the banner would be a guess on a busy machine."""
+    from test_emulator_pymavlink import Client
 
-    mav = mav2.MAVLink(None, srcSystem=255, srcComponent=190)
-    deadline = time.monotonic() + timeout_s
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
-        gcs.settimeout(0.5)
-        while True:
-            assert time.monotonic() < deadline, "no telemetry with the emulated clock running"
-            gcs.sendto(mav.heartbeat_encode(6, 8, 0, 0, 0).pack(mav), ("127.0.0.1", port))
-            try:
-                data, _ = gcs.recvfrom(65535)
-            except TimeoutError:
-                continue
-            if any(getattr(m, "time_boot_ms", 0) > 0 for m in mav.parse_buffer(data) or []):
-                return
+    c = Client(port)
+    try:
+        c.recv(("LOCAL_POSITION_NED",), timeout_s, cond=lambda m: m.time_boot_ms > 0)
+    finally:
+        c.close()
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])

@@ -74,17 +74,18 @@ class Client:
             self.drain()
             time.sleep(0.02)
 
-    def stream_until(self, cond, seconds: float, **sp) -> bool:
-        """stream() until cond() holds (True) or `seconds` of wall time pass (False): for what takes emulated time while
-        the setpoint stream stays alive."""
+    def _until(self, cond, seconds: float, step) -> bool:
         end = time.monotonic() + seconds
         while not cond():
             if time.monotonic() >= end:
                 return False
-            self.setpoint(**sp)
-            self.drain()
-            time.sleep(0.05)
+            step()
         return True
+
+    def stream_until(self, cond, seconds: float, **sp) -> bool:
+        """stream() until cond() holds (True) or `seconds` of wall time pass (False): for what takes emulated time while
+        the setpoint stream stays alive."""
+        return self._until(cond, seconds, lambda: self.stream(0.05, **sp))
 
     def said(self, cond, timeout: float = 10.0) -> str:
         """The first STATUSTEXT (read so far, or arriving within `timeout`) whose text satisfies cond: a text the vehicle
@@ -97,13 +98,7 @@ class Client:
     def idle_until(self, cond, seconds: float) -> bool:
         """idle() until cond() holds (True) or `seconds` of wall time pass (False): for what takes emulated time, which
         a busy machine stretches (the emulator drops wall time it could not keep up with)."""
-        end = time.monotonic() + seconds
-        while not cond():
-            if time.monotonic() >= end:
-                return False
-            self.drain()
-            time.sleep(0.02)
-        return True
+        return self._until(cond, seconds, lambda: self.idle(0.02))
 
     def drain(self):
         while (msg := self.m.recv_match(blocking=False)) is not None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 os.environ["MAVLINK20"] = "1"
-from sim.emulator.setpoint_age import LATE_MS, SetpointAges  # noqa: E402
+from sim.emulator.setpoint_age import _BIN_MS, LATE_MS, SetpointAges  # noqa: E402
 
 from test_emulator_pymavlink import VEL_YAWRATE, Client, port_of, started_emulators  # noqa: E402
 
@@ -55,10 +55,13 @@ def test_the_emulator_ages_stamped_setpoints_from_its_own_clock(make):
     c.m.mav.set_position_target_local_ned_send(lp.time_boot_ms + 60_000, 1, 1, 1, VEL_YAWRATE, 0, 0, 0, 12.0, 0, 0, 0,
                                                0, 0, 0, 0)
     # until the emulator has read all 22 (0.3 s was once enough; a busy host may take longer than any fixed wait)
-    c.idle_until(lambda: emu.setpoint_ages.summary()["count"] - before[1]["count"] >= 20
-                 and emu.setpoint_ages.summary()["unmatched"] - before[1]["unmatched"] >= 2, 30.0)
+    def read_all() -> bool:
+        now = emu.setpoint_ages.summary()
+        return now["count"] - before[1]["count"] >= 20 and now["unmatched"] - before[1]["unmatched"] >= 2
+
+    c.idle_until(read_all, 30.0)
     s = emu.setpoint_ages.summary()
-    ages = np.repeat(np.arange(emu.setpoint_ages.counts.size) * 5, emu.setpoint_ages.counts - before[0])  # bin edges
+    ages = np.repeat(np.arange(emu.setpoint_ages.counts.size) * _BIN_MS, emu.setpoint_ages.counts - before[0])  # bin edges
     c.close()
     assert s["count"] - before[1]["count"] == 20 and s["unmatched"] - before[1]["unmatched"] == 2, s
     stale, fresh = ages[ages >= stale_ms], ages[ages < stale_ms]
