@@ -1,0 +1,75 @@
+"""The README's result tables are the result files' tables: what it shows of the method comparison and of the
+recipe's seeds is what `benchmarks/compare.py` and `scripts/recipe_seeds.py` wrote, cell for cell, so that a
+table copied by hand cannot drift from the run it reports."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _section(text: str, heading: str) -> str:
+    """The lines of a `### heading` section of a markdown page, up to the next heading of any level <= 3."""
+    lines = text.splitlines()
+    start = lines.index(heading) + 1
+    end = next((i for i in range(start, len(lines)) if lines[i].startswith(("# ", "## ", "### "))), len(lines))
+    return "\n".join(lines[start:end])
+
+
+def _tables(text: str) -> list[list[str]]:
+    """Every markdown table of a text, as its lines (header, rule, rows)."""
+    tables, current = [], []
+    for line in text.splitlines() + [""]:
+        if line.startswith("|"):
+            current.append(line.rstrip())
+        elif current:
+            tables.append(current)
+            current = []
+    return tables
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def _rows(table: list[str]) -> tuple[list[str], list[dict[str, str]]]:
+    header = _cells(table[0])
+    return header, [dict(zip(header, _cells(line))) for line in table[2:]]
+
+
+def test_the_readme_helpers_find_tables_and_sections():
+    page = "# T\n\n### A\ntext\n| a | b |\n|---|---|\n| 1 | 2 |\n\n| c |\n|---|\n| 3 |\n### B\n| x |\n|---|\n| 9 |\n"
+    tables = _tables(_section(page, "### A"))
+    assert [t[0] for t in tables] == ["| a | b |", "| c |"]
+    assert _rows(tables[0]) == (["a", "b"], [{"a": "1", "b": "2"}])
+
+
+def test_the_readme_comparison_tables_are_the_compare_files_tables():
+    readme = _section((ROOT / "README.md").read_text(), "### The method comparison, so far")
+    shown = _tables(readme)
+    written = "\n".join(line.rstrip() for line in (ROOT / "results/compare/partial/compare.md").read_text().splitlines())
+    assert len(shown) >= 2, "the README's comparison section shows no tables"
+    for table in shown:
+        missing = [line for line in table if line not in written.splitlines()]
+        assert "\n".join(table) in written, (f"README table {table[0]!r} is not in results/compare/partial/compare.md as it is; "
+                                             f"first row not there: {missing[:1]}")
+
+
+def test_the_readme_recipe_table_is_the_recipe_file_row_for_row():
+    readme = _tables(_section((ROOT / "README.md").read_text(), "### The recipe, three seeds"))
+    written = _tables((ROOT / "results/recipe/recipe_seeds.md").read_text())
+    assert len(readme) == 1 and len(written) == 1
+    shown_header, shown = _rows(readme[0])
+    file_header, rows = _rows(written[0])
+    by_run = {row["run"]: row for row in rows}
+    assert [row["run"] for row in shown] == [row["run"] for row in rows]
+    # The README writes the wall time with its unit ("18 min") where the file's header carries it ("wall (min)").
+    columns = {name: name for name in shown_header if name in file_header}
+    columns["wall"] = "wall (min)"
+    assert len(columns) >= 9, f"the README's recipe table shares only {sorted(columns)} with the file"
+    for row in shown:
+        for readme_name, file_name in columns.items():
+            value = row[readme_name].removesuffix(" min") if readme_name == "wall" else row[readme_name]
+            expected = by_run[row["run"]][file_name]
+            assert value == expected, f"run {row['run']}, {readme_name}: README {row[readme_name]!r}, file {expected!r}"
