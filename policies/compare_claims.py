@@ -164,8 +164,8 @@ def _excess_claim(text: str, numbers: dict, ac: tuple[float, int], a: tuple[floa
     held = bool(excess >= CLAIM_3_HELD_AT)
     return {"id": 3, "claim": text, "held": held, "numbers": numbers,
             "text": f"{text}: {_verdict(held)}{basis}. {measure[0].upper()}{measure[1:]}: AC-MASAC {r_ac:.0f} "
-                    f"({_n_seeds(n_ac)}), A-MASAC {r_a:.0f} ({_n_seeds(n_a)}): {excess:+.0%} (the paper: +82%; held "
-                    "from +41%)."}
+                    f"({_n_seeds(n_ac)}), A-MASAC {r_a:.0f} ({_n_seeds(n_a)}): {excess:+.0%} (the paper claims +82%; "
+                    "held at +41% or more, half of that)."}
 
 
 def _n_seeds(n: int, noun: str = "seed") -> str:
