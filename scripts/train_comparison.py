@@ -1,7 +1,7 @@
 """Train every learned method and seed of the comparison, a few at a time, and seal each finished run.
 
     .venv/bin/python scripts/train_comparison.py --methods acmasac,cmasac,amasac,masac,maddpg --seeds 1,2,3 \\
-        [--lanes 2] [--runs runs/compare] [--sealed results/compare/sealed]
+        [--lanes 2] [--runs runs/compare] [--sealed results/compare/sealed] [--nice 19]
 
 Why: the comparison is fifteen runs of one to three and a half CPU-hours each (docs/methods.md), more than a
 2-core machine gives in one sitting. This keeps every core busy with one run (one thread each), resumes the
@@ -14,7 +14,11 @@ does nothing twice. The runs are exactly the ones docs/methods.md lists:
 Each run's output is appended to RUNS/<method>/seed<S>.log; this prints one line per run when it starts and
 ends, and every --report-every seconds each running run's updates, rate and ETA to its budget. SIGTERM (or
 Ctrl-C) is passed on to the runs, which checkpoint and stop (swarm-train's own stop); the next start resumes
-them. A run that fails is reported with its log's last lines and not retried; the exit status is then 1."""
+them. A run that fails is reported with its log's last lines and not retried; the exit status is then 1.
+
+The queue writes its pid to RUNS/queue.pid while it runs (`kill $(cat runs/compare/queue.pid)` stops it), and a
+second queue on the same RUNS is refused while the first is alive: two would train the same runs at once. --nice N
+starts every run N steps nicer than the queue, so that other work on the machine keeps its share of the cores."""
 
 from __future__ import annotations
 
@@ -96,8 +100,8 @@ def plan(methods: list[str], seeds: list[int], runs: Path, sealed: Path, budget:
 class Queue:
     """Lanes that each take the next waiting job, run it to its end and seal it."""
 
-    def __init__(self, jobs: list[Job], lanes: int, extra: list[str], report_every_s: float) -> None:
-        self.jobs, self.lanes, self.extra, self.report_every_s = jobs, lanes, extra, report_every_s
+    def __init__(self, jobs: list[Job], lanes: int, extra: list[str], report_every_s: float, nice: int = 0) -> None:
+        self.jobs, self.lanes, self.extra, self.report_every_s, self.nice = jobs, lanes, extra, report_every_s, nice
         self.lock = threading.RLock()  # re-entrant: the SIGTERM handler runs on the main thread, which may hold it
         self.children: dict[str, subprocess.Popen] = {}
         self.stopping = False
@@ -143,8 +147,13 @@ class Queue:
                     job.status = "waiting"
                     return
                 child = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                if self.nice:
+                    # After the start rather than in a preexec_fn, which is unsafe in a threaded parent; the child
+                    # is still importing torch when this lands.
+                    os.setpriority(os.PRIO_PROCESS, child.pid, os.getpriority(os.PRIO_PROCESS, 0) + self.nice)
                 self.children[job.name] = child
-            self.say(f"{job.name}: {'resumed' if '--resume' in cmd else 'started'} (pid {child.pid}), budget {job.budget} updates")
+            nice = f", nice +{self.nice}" if self.nice else ""
+            self.say(f"{job.name}: {'resumed' if '--resume' in cmd else 'started'} (pid {child.pid}{nice}), budget {job.budget} updates")
             for line in child.stdout:
                 log.write(line)
                 log.flush()
@@ -229,6 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report-every", type=float, default=300.0, metavar="S", help="progress report period (s)")
     ap.add_argument("--max-updates", type=int, help="a budget other than the configs' (a short try; such runs are "
                                                     "refused by the comparison unless it matches)")
+    ap.add_argument("--nice", type=int, default=0, metavar="N", help="start each run N steps nicer than the queue (0 to 19)")
     ap.add_argument("--smoke", action="store_true", help="swarm-train's tiny runs (for tests)")
     args = ap.parse_args(argv)
     try:
@@ -239,16 +249,48 @@ def main(argv: list[str] | None = None) -> int:
     if args.lanes < 1:
         print(f"train_comparison: --lanes {args.lanes}: expected at least 1", file=sys.stderr)
         return 2
+    if not 0 <= args.nice <= 19:
+        print(f"train_comparison: --nice {args.nice}: expected 0 to 19", file=sys.stderr)
+        return 2
     budget = 40 if args.smoke and args.max_updates is None else args.max_updates  # swarm-train --smoke's own cap
     try:
         jobs = plan([m.strip() for m in args.methods.split(",")], seeds, args.runs.resolve(), args.sealed.resolve(), budget)
     except PlanError as exc:
         print(f"train_comparison: {exc}", file=sys.stderr)
         return 2
-    queue = Queue(jobs, args.lanes, ["--smoke"] if args.smoke else [], args.report_every)
+    pid_file = args.runs.resolve() / "queue.pid"
+    if (other := running_queue(pid_file)) is not None:
+        print(f"train_comparison: a queue is already running on {args.runs} (pid {other}, {pid_file}); "
+              f"stop it first (kill {other})", file=sys.stderr)
+        return 2
+    queue = Queue(jobs, args.lanes, ["--smoke"] if args.smoke else [], args.report_every, args.nice)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, queue.stop)
-    return queue.run()
+    pid_file.parent.mkdir(parents=True, exist_ok=True)
+    pid_file.write_text(f"{os.getpid()}\n")
+    try:
+        return queue.run()
+    finally:
+        pid_file.unlink(missing_ok=True)
+
+
+def running_queue(pid_file: Path) -> int | None:
+    """The pid in pid_file when that process is alive and is a comparison queue (a stale file names a dead or
+    reused pid), else None."""
+    try:
+        pid = int(pid_file.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        pass  # alive, another user's
+    cmdline = Path(f"/proc/{pid}/cmdline")
+    if cmdline.exists() and b"train_comparison" not in cmdline.read_bytes():
+        return None  # the pid was reused by something else
+    return pid
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -44,7 +45,7 @@ def test_a_run_is_trained_to_its_budget_sealed_once_and_not_trained_again(tmp_pa
 
 def test_a_stop_midway_checkpoints_and_the_same_command_resumes_to_the_budget(tmp_path):
     budget = "600"
-    first = _queue(tmp_path, "--smoke", "--max-updates", budget)
+    first = _queue(tmp_path, "--smoke", "--max-updates", budget, "--nice", "3")
     lines = []
     deadline = time.monotonic() + 180
     for line in first.stdout:  # wait until the run reports updates, then stop the queue as a session end would
@@ -52,10 +53,22 @@ def test_a_stop_midway_checkpoints_and_the_same_command_resumes_to_the_budget(tm
         if "maddpg seed1: " in line and "/600 updates" in line and not line.split(": ")[1].startswith("0/"):
             break
         assert time.monotonic() < deadline, "".join(lines)
+    # While it runs: its pid file names it, the run is 3 steps nicer than the queue, and a second queue on the
+    # same run folders is refused (it would train the same run twice at once).
+    pid_file = tmp_path / "runs" / "queue.pid"
+    assert pid_file.read_text().split() == [str(first.pid)]
+    child = int(re.search(r"maddpg seed1: started \(pid (\d+), nice \+3\)", "".join(lines)).group(1))
+    assert os.getpriority(os.PRIO_PROCESS, child) == os.getpriority(os.PRIO_PROCESS, first.pid) + 3
+    second_queue = subprocess.run([sys.executable, str(SCRIPT), "--methods", "maddpg", "--seeds", "1",
+                                   "--runs", str(tmp_path / "runs"), "--smoke"], cwd=ROOT, capture_output=True, text=True)
+    assert second_queue.returncode == 2, second_queue.stdout + second_queue.stderr
+    assert f"a queue is already running on {tmp_path / 'runs'} (pid {first.pid}" in second_queue.stderr
+    assert "Traceback" not in second_queue.stderr and "started" not in second_queue.stdout
     first.send_signal(signal.SIGTERM)
     rest, _ = first.communicate(timeout=120)
     assert first.returncode == 0, "".join(lines) + rest
     assert "stopped at about" in rest, rest
+    assert not pid_file.exists()  # removed on the way out, so the next start is not refused
     run = tmp_path / "runs" / "maddpg" / "seed1"
     assert (run / "checkpoint.pt").exists() and not (tmp_path / "sealed" / "maddpg" / "seed1").exists()
     second = _queue(tmp_path, "--smoke", "--max-updates", budget)
@@ -69,7 +82,8 @@ def test_a_stop_midway_checkpoints_and_the_same_command_resumes_to_the_budget(tm
 
 def test_unknown_method_and_bad_seeds_are_one_line_errors(tmp_path):
     for args, expected in ((["--methods", "ppo"], "'ppo' is not a learned method"),
-                           (["--seeds", "one"], "--seeds 'one': expected comma-separated integers")):
+                           (["--seeds", "one"], "--seeds 'one': expected comma-separated integers"),
+                           (["--nice", "20"], "--nice 20: expected 0 to 19")):
         res = subprocess.run([sys.executable, str(SCRIPT), *args, "--runs", str(tmp_path)], cwd=ROOT,
                              capture_output=True, text=True, env=dict(os.environ))
         assert res.returncode == 2 and expected in res.stderr and "Traceback" not in res.stderr, res.stderr
