@@ -33,6 +33,7 @@ the role's limits (sim.contract)."""
 from __future__ import annotations
 
 import itertools
+from typing import TYPE_CHECKING
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,6 +43,9 @@ from sim.contract import (
     AIRSPACE_X, AIRSPACE_Y, COLLISION_RADIUS, FOLLOWER_LIMITS, GOAL_RADIUS, LEADER_LIMITS, RoleLimits, wrap_angle,
 )
 from sim.policy_runtime import teammate_views
+
+if TYPE_CHECKING:
+    from sim.env import BatchedSwarmEnv
 
 # (along the leader's heading, to its left) in metres, for follower slots 0..4; beyond, a column behind.
 FORMATION_SLOTS = np.array([[-15.0, 15.0], [-15.0, -15.0], [-30.0, 25.0], [-30.0, -25.0], [-40.0, 0.0]])
@@ -88,7 +92,8 @@ def turn_rate_towards(psi: np.ndarray, psi_des: np.ndarray, lim: RoleLimits, gai
     return np.clip(gain * wrap_angle(psi_des - psi), -lim.omega_max, lim.omega_max)
 
 
-def pure_pursuit_rate(x, y, psi, v, tx, ty, lim: RoleLimits) -> np.ndarray:
+def pure_pursuit_rate(x: np.ndarray, y: np.ndarray, psi: np.ndarray, v: np.ndarray, tx: np.ndarray, ty: np.ndarray,
+                      lim: RoleLimits) -> np.ndarray:
     """Pure pursuit: the arc through the target point, omega = 2 v sin(alpha) / L, clipped; a
     target behind the vehicle (|alpha| > 90 degrees) gets the full turn towards it."""
     alpha = wrap_angle(np.arctan2(ty - y, tx - x) - psi)
@@ -102,7 +107,8 @@ def acceleration_towards(v: np.ndarray, v_des: np.ndarray, lim: RoleLimits, tau:
     return np.clip((np.clip(v_des, lim.v_min, lim.v_max) - v) / tau, -lim.u_max, lim.u_max)
 
 
-def slot_points(z_self: np.ndarray, z_leader: np.ndarray, leader_valid: np.ndarray, slots: np.ndarray):
+def slot_points(z_self: np.ndarray, z_leader: np.ndarray, leader_valid: np.ndarray,
+                slots: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Each follower's slot in the world, from its own view: (sx, sy, leader heading, leader speed)."""
     lx, ly, lv = z_self[:, 4], z_self[:, 5], z_self[:, 6]
     lpsi = np.where(leader_valid, z_leader[:, 3], z_self[:, 3])
@@ -119,7 +125,7 @@ class ClassicPolicy:
     def __init__(self) -> None:
         self.env = None
 
-    def bind(self, env) -> None:
+    def bind(self, env: BatchedSwarmEnv) -> None:
         """Attach the world about to be flown (its obstacles are the map), forget any earlier episode and
         give the followers their slots (call it right after the reset)."""
         self.env = env

@@ -31,6 +31,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -212,7 +213,7 @@ def aggregate(results: dict[str, dict[str, dict[str, dict]]]) -> dict[str, dict[
     return out
 
 
-def across_seeds(values) -> dict[str, Any]:
+def across_seeds(values: Sequence[float]) -> dict[str, Any]:
     """Mean, standard deviation (ddof 1; 0.0 for one value), n and the 95% t interval (None for n < 2) of per-seed
     figures."""
     v = np.asarray(values, dtype=np.float64)

@@ -12,13 +12,14 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from sim.contract import FOLLOWER_LIMITS, LEADER_LIMITS, wrap_angle
 from sim.env import BatchedSwarmEnv
 from sim.metrics import summarize
-from sim.recorder import TrajectoryRecorder
+from sim.recorder import EpisodeTrajectory, TrajectoryRecorder
 from swarm_bridge.safety import filter_world_normalised
 
 LEADER_CRUISE = 14.0  # m/s, slow enough for followers (up to 30 m/s) to catch up
@@ -42,7 +43,7 @@ def scripted_actions(obs_leader: np.ndarray, obs_followers: np.ndarray) -> np.nd
     return np.clip(np.concatenate([lead[:, None], foll], axis=1), -1.0, 1.0)
 
 
-def run_episode(world: str = "world5", seed: int = 0, safety: bool = True, **overrides):
+def run_episode(world: str = "world5", seed: int = 0, safety: bool = True, **overrides: Any) -> EpisodeTrajectory:
     """Fly one scripted episode (through the separation filter unless `safety` is False); returns its EpisodeTrajectory."""
     env = BatchedSwarmEnv(world, num_envs=1, autoreset=False, **overrides)
     z_l, z_f, _ = env.reset(seed=seed)

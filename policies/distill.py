@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
 
 from policies.checkpoint import load, save_atomic
 from policies.evaluate import TorchSwarmPolicy, evaluate
@@ -111,7 +112,7 @@ class Dataset:
         self.n, self.head = n, int(s["head"])
 
 
-def imitation_loss(learner, zl: torch.Tensor, zf: torch.Tensor, fm: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+def imitation_loss(learner: nn.Module, zl: torch.Tensor, zf: torch.Tensor, fm: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Squared error of both actors' deterministic actions to the targets, plus the log sigma pull."""
     mu_l, ls_l = learner.leader(zl, zf, fm)
     mu_f, ls_f = learner.follower(zl, zf, fm)

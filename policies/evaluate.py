@@ -16,7 +16,7 @@ import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -32,6 +32,22 @@ from sim.worlds import PAPER_WORLD_OVERRIDES
 from swarm_bridge.safety import InterventionStats, SafetyParams, add_filter_flags, filter_from_flags, filter_world
 
 eval_seeds = eval_slot_seeds
+
+
+class SwarmPolicy(Protocol):
+    """What the evaluator flies: OnnxSwarmPolicy, TorchSwarmPolicy and the classic controllers (which also have a
+    `bind(env)`, called after the reset). `profile` names the observation layout to build for it."""
+
+    profile: str
+
+    def act_batch(self, z_leader: np.ndarray, z_followers: np.ndarray, follower_mask: np.ndarray,
+                  leader_view_mask: np.ndarray | None = None, follower_view_mask: np.ndarray | None = None,
+                  follower_leader_valid: np.ndarray | None = None) -> np.ndarray: ...
+
+    def leader_action(self, z_leader: np.ndarray, z_followers: np.ndarray, follower_mask: np.ndarray) -> np.ndarray: ...
+
+    def follower_action(self, z_self: np.ndarray, z_leader: np.ndarray, z_others: np.ndarray, others_mask: np.ndarray,
+                        leader_valid: np.ndarray) -> np.ndarray: ...
 
 
 class TorchSwarmPolicy:
@@ -55,8 +71,9 @@ class TorchSwarmPolicy:
         self._lead = LeaderPolicyGraph(learner.leader).eval()
         self._fol = FollowerPolicyGraph(learner.follower).eval()
 
-    def act_batch(self, z_leader, z_followers, follower_mask, leader_view_mask=None, follower_view_mask=None,
-                  follower_leader_valid=None):
+    def act_batch(self, z_leader: np.ndarray, z_followers: np.ndarray, follower_mask: np.ndarray,
+                  leader_view_mask: np.ndarray | None = None, follower_view_mask: np.ndarray | None = None,
+                  follower_leader_valid: np.ndarray | None = None) -> np.ndarray:
         """OnnxSwarmPolicy.act_batch, on one thread; batched over the followers when every view is whole."""
         t = self._torch
         threads = t.get_num_threads()
@@ -76,12 +93,12 @@ class TorchSwarmPolicy:
         finally:
             t.set_num_threads(threads)
 
-    def leader_action(self, zl, zf, fm):
+    def leader_action(self, zl: np.ndarray, zf: np.ndarray, fm: np.ndarray) -> np.ndarray:
         t = self._torch
         with t.no_grad():
             return self._lead(t.as_tensor(zl, dtype=t.float32), t.as_tensor(zf, dtype=t.float32), t.as_tensor(fm, dtype=t.bool)).numpy()
 
-    def follower_action(self, zs, zl, zo, om, lv):
+    def follower_action(self, zs: np.ndarray, zl: np.ndarray, zo: np.ndarray, om: np.ndarray, lv: np.ndarray) -> np.ndarray:
         t = self._torch
         with t.no_grad():
             return self._fol(*(t.as_tensor(x, dtype=t.float32) for x in (zs, zl, zo)), t.as_tensor(om, dtype=t.bool),
@@ -91,7 +108,7 @@ class TorchSwarmPolicy:
 CLASSIC_NAMES = ("rrtstar", "apf")  # controllers, not files: policies.classic
 
 
-def load_policy(path: str | Path):
+def load_policy(path: str | Path) -> SwarmPolicy:
     """An exported folder, a swarm-train checkpoint, or a classic controller by name ('rrtstar', 'apf')."""
     if str(path) in CLASSIC_NAMES:
         from policies.classic import classic_policy
@@ -121,7 +138,7 @@ class PacketDropout:
     def reset_slots(self, which: np.ndarray) -> None:
         self.heard[which] = False
 
-    def act(self, policy, zl: np.ndarray, zf: np.ndarray, fm: np.ndarray) -> np.ndarray:
+    def act(self, policy: SwarmPolicy, zl: np.ndarray, zf: np.ndarray, fm: np.ndarray) -> np.ndarray:
         E, F, D = zf.shape
         if self.p == 0:
             return policy.act_batch(zl, zf, fm)
@@ -146,7 +163,7 @@ class PacketDropout:
         return out
 
 
-def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, drop_mode: str = "mask",
+def evaluate(policy: SwarmPolicy, world: str, episodes: int, seed: int, p_drop: float = 0.0, drop_mode: str = "mask",
              record_slots: int = 2, overrides: dict | None = None, progress: bool = True,
              safety: SafetyParams | None = None) -> tuple[dict[str, Any], list]:
     """Run `episodes` episodes (one per slot) deterministically; returns (summary, trajectories).
@@ -215,7 +232,7 @@ def evaluate(policy, world: str, episodes: int, seed: int, p_drop: float = 0.0, 
 
 
 def format_table(rows: dict[str, dict[str, Any]]) -> str:
-    def ci(s, k):
+    def ci(s: dict[str, Any], k: str) -> str:
         v, c = s.get(k), s.get(k + "_ci")
         return "-" if v is None else (f"{v:.3f} [{c[0]:.3f}, {c[1]:.3f}]" if c else f"{v:.3f}")
     head = (f"{'world':<8} {'episodes':>8}  {'SR [95% CI]':<24} {'FKR [95% CI]':<24} {'SMT [95% CI]':<28} {'mean success len':>16}"

@@ -43,7 +43,7 @@ class LeaderPolicyGraph(nn.Module):
         self.actor = actor
         self.register_buffer("scale", torch.tensor([LEADER_LIMITS.u_max, LEADER_LIMITS.omega_max]))
 
-    def forward(self, z_leader, z_followers, follower_mask):
+    def forward(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor) -> torch.Tensor:
         mu, _ = self.actor(z_leader, z_followers, follower_mask)
         return torch.tanh(mu) * self.scale
 
@@ -56,7 +56,8 @@ class FollowerPolicyGraph(nn.Module):
         self.actor = actor
         self.register_buffer("scale", torch.tensor([FOLLOWER_LIMITS.u_max, FOLLOWER_LIMITS.omega_max]))
 
-    def forward(self, z_self, z_leader, z_others, others_mask, leader_valid):
+    def forward(self, z_self: torch.Tensor, z_leader: torch.Tensor, z_others: torch.Tensor, others_mask: torch.Tensor,
+                leader_valid: torch.Tensor) -> torch.Tensor:
         mu, _ = self.actor.forward_single(z_self, z_leader, z_others, others_mask, leader_valid)
         return torch.tanh(mu) * self.scale
 

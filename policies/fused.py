@@ -56,7 +56,8 @@ class Scene:
     weight: torch.Tensor
 
     @staticmethod
-    def pair(z_leader, z_followers, follower_mask, next_leader, next_followers, next_mask) -> tuple["Scene", "Scene"]:
+    def pair(z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor, next_leader: torch.Tensor,
+             next_followers: torch.Tensor, next_mask: torch.Tensor) -> tuple["Scene", "Scene"]:
         """The Scenes of a batch and of its next states, prepared in one pass."""
         both = Scene.of(torch.cat([z_leader, next_leader]), torch.cat([z_followers, next_followers]),
                         torch.cat([follower_mask, next_mask]))
@@ -217,7 +218,8 @@ def _split(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return out[..., :2], out[..., 2:].clamp(LOG_STD_MIN, LOG_STD_MAX)
 
 
-def actors(leader: nn.Module, follower: nn.Module, sc: Scene):
+def actors(leader: nn.Module, follower: nn.Module,
+           sc: Scene) -> tuple[tuple[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
     """LeaderActor and FollowerActor on one Scene (every follower, leader valid): ((mu, log_std) (B, 2),
     (mu, log_std) (B, F, 2)), as `leader(zl, zf, fm)` and `follower(zl, zf, fm)` give them."""
     b, n_f, d_f = sc.ff.shape
@@ -253,13 +255,14 @@ def _branches(critic, sc: Scene, e_l_query, e_f_keys, e_l_key, e_f_query, a_lead
     return q_l, q_f
 
 
-def critic_values(critic: nn.Module, sc: Scene, a_leader: torch.Tensor, a_followers: torch.Tensor):
+def critic_values(critic: nn.Module, sc: Scene, a_leader: torch.Tensor, a_followers: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """TwinCritic.forward on a Scene: Q_L (2, B), Q_F (2, B, F)."""
     e_l, e_f = _embed(critic, sc, a_leader, a_followers)
     return _branches(critic, sc, e_l, e_f, e_l, e_f, a_leader, a_followers)
 
 
-def policy_values(critic: nn.Module, sc: Scene, a_leader_new, a_followers_new, a_leader_old, a_followers_old):
+def policy_values(critic: nn.Module, sc: Scene, a_leader_new: torch.Tensor, a_followers_new: torch.Tensor, a_leader_old: torch.Tensor,
+                  a_followers_old: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """TwinCritic.policy_values on a Scene. The replayed actions' embeddings need no autograd: the
     critic is frozen in the actor step and the replayed actions are data."""
     e_l_new, e_f_new = _embed(critic, sc, a_leader_new, a_followers_new)

@@ -105,7 +105,7 @@ class MLPLeaderActor(nn.Module):
         self.deterministic = deterministic
         self.net = mlp([leader_feature_dim(profile), *hidden, 2 if deterministic else 4])
 
-    def forward(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor):
+    def forward(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, D), (B, F, D) unread, (B, F) unread -> (mu, log_std) (B, 2) or, deterministic, (pre-tanh action, 0)."""
         out = self.net(leader_features(z_leader))
         if torch.onnx.is_in_onnx_export():
@@ -122,12 +122,12 @@ class MLPFollowerActor(nn.Module):
         self.net = mlp([follower_feature_dim(profile), *hidden, 2 if deterministic else 4])
 
     def forward(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor,
-                leader_valid: torch.Tensor | None = None):
+                leader_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """All followers at once: (B, D) unread, (B, F, D), (B, F) unread -> (B, F, 2) each."""
         return _head(self.net(follower_features(z_followers)), self.deterministic)
 
     def forward_single(self, z_self: torch.Tensor, z_leader: torch.Tensor, z_others: torch.Tensor, others_mask: torch.Tensor,
-                       leader_valid: torch.Tensor):
+                       leader_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One follower's view, as a vehicle has it: only z_self is read -> (B, 2) each."""
         out = self.net(follower_features(z_self))
         if torch.onnx.is_in_onnx_export():
@@ -147,7 +147,8 @@ class JointCritic(nn.Module):
         self.leader_net = StackedMLP(n, [d_in, *hidden, 1])
         self.follower_net = StackedMLP(n, [d_in, *hidden, max_followers])
 
-    def joint(self, z_leader, z_followers, follower_mask, a_leader, a_followers) -> torch.Tensor:
+    def joint(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor, a_leader: torch.Tensor,
+              a_followers: torch.Tensor) -> torch.Tensor:
         """(B, D), (B, F, D), (B, F) bool, (B, 2), (B, F, 2) -> (B, d_in), padded to max_followers, padding zero."""
         b, f = follower_mask.shape
         m = follower_mask.to(z_leader.dtype)

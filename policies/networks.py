@@ -116,7 +116,7 @@ class LeaderActor(nn.Module):
         self.attn = block()
         self.head = gaussian_head()
 
-    def forward(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor):
+    def forward(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """z_leader (B, D), z_followers (B, F, D), follower_mask (B, F) bool -> (mu, log_std) (B, 2)."""
         e_l = self.enc_leader(leader_features(z_leader))
         e_f = self.enc_follower(follower_features(z_followers))
@@ -139,7 +139,7 @@ class FollowerActor(nn.Module):
         self.head = gaussian_head()
 
     def forward(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor,
-                leader_valid: torch.Tensor | None = None):
+                leader_valid: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """All followers at once: (B, D), (B, F, D), (B, F) -> (mu, log_std) (B, F, 2).
 
         Each follower's keys are the leader and every valid follower, itself included (its self
@@ -160,7 +160,7 @@ class FollowerActor(nn.Module):
         return _split(self.head(ctx))
 
     def forward_single(self, z_self: torch.Tensor, z_leader: torch.Tensor, z_others: torch.Tensor, others_mask: torch.Tensor,
-                       leader_valid: torch.Tensor):
+                       leader_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """One follower's view, as a vehicle has it: (B, D), (B, D), (B, M, D), (B, M), (B,) -> (B, 2) each.
 
         Its keys are the leader, itself and its M teammates: the same set `forward` gives follower
@@ -178,7 +178,7 @@ class FollowerActor(nn.Module):
         return _split(self.head(ctx))
 
 
-def squashed_sample(mu: torch.Tensor, log_std: torch.Tensor, deterministic: bool = False):
+def squashed_sample(mu: torch.Tensor, log_std: torch.Tensor, deterministic: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
     """tanh-squashed Gaussian: action in (-1, 1) and its log-probability (summed over the 2 dims)."""
     if deterministic:
         return torch.tanh(mu), torch.zeros(mu.shape[:-1], device=mu.device)
@@ -290,12 +290,15 @@ class TwinCritic(nn.Module):
         q_f = self.head_follower(torch.cat([ctx_f, a_followers.expand(2, b, n_f, 2)], -1))[..., 0]
         return q_l, q_f
 
-    def forward(self, z_leader, z_followers, follower_mask, a_leader, a_followers):
+    def forward(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor, a_leader: torch.Tensor,
+                a_followers: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, D), (B, F, D), (B, F) bool, (B, 2), (B, F, 2) -> Q_L (2, B), Q_F (2, B, F)."""
         e_l, e_f = self._encode(leader_features(z_leader), follower_features(z_followers), a_leader, a_followers)
         return self._branches(e_l, e_f, e_l, e_f, follower_mask, a_leader, a_followers, self._geometry(z_leader, z_followers))
 
-    def policy_values(self, z_leader, z_followers, follower_mask, a_leader_new, a_followers_new, a_leader_old, a_followers_old):
+    def policy_values(self, z_leader: torch.Tensor, z_followers: torch.Tensor, follower_mask: torch.Tensor,
+                      a_leader_new: torch.Tensor, a_followers_new: torch.Tensor, a_leader_old: torch.Tensor,
+                      a_followers_old: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """What each role's actor maximises, in one pass: Q_L(s, a_L new, a_F replayed) and
         Q_F(s, a_L replayed, a_F new). Equal to two forward calls, with the shared work done once."""
         fl, ff = leader_features(z_leader), follower_features(z_followers)

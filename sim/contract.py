@@ -8,6 +8,7 @@ Everything is SI (metres, seconds, radians) and vectorised over any leading batc
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
 
@@ -137,38 +138,44 @@ def step_dynamics(
 # Frames: world (x east, y north, psi CCW from east) <-> MAVLink LOCAL_NED (x north, y east, z down,
 # yaw 0 = north, clockwise positive). docs/world.md, Units and frames.
 # ---------------------------------------------------------------------------------------------
-def world_to_ned(x, y, psi, altitude=0.0):
+def world_to_ned(
+    x: np.ndarray | float, y: np.ndarray | float, psi: np.ndarray | float, altitude: np.ndarray | float = 0.0
+) -> tuple[np.ndarray | float, np.ndarray | float, np.ndarray | float, np.ndarray | float]:
     """World position, heading and altitude -> (north, east, down, yaw_ned)."""
     return y, x, -altitude, wrap_angle(np.pi / 2 - psi)
 
 
-def ned_to_world(north, east, down, yaw_ned):
+def ned_to_world(
+    north: np.ndarray | float, east: np.ndarray | float, down: np.ndarray | float, yaw_ned: np.ndarray | float
+) -> tuple[np.ndarray | float, np.ndarray | float, np.ndarray | float, np.ndarray | float]:
     """(north, east, down, yaw_ned) -> world (x, y, psi, altitude)."""
     return east, north, wrap_angle(np.pi / 2 - yaw_ned), -down
 
 
-def world_velocity_to_ned(v, psi):
+def world_velocity_to_ned(v: np.ndarray | float, psi: np.ndarray | float) -> tuple[np.ndarray | float, np.ndarray | float]:
     """Speed v along world heading psi -> (v_north, v_east)."""
     return v * np.sin(psi), v * np.cos(psi)
 
 
-def ned_velocity_to_world(v_north, v_east):
+def ned_velocity_to_world(v_north: np.ndarray | float, v_east: np.ndarray | float) -> tuple[np.ndarray | float, np.ndarray | float]:
     """(v_north, v_east) -> (speed, world heading of the velocity vector)."""
     return np.hypot(v_north, v_east), np.arctan2(v_north, v_east)
 
 
-def body_to_ned(forward, right, yaw_ned):
+def body_to_ned(
+    forward: np.ndarray | float, right: np.ndarray | float, yaw_ned: np.ndarray | float
+) -> tuple[np.ndarray | float, np.ndarray | float]:
     """A body-frame (FRD) horizontal vector -> (north, east) at NED yaw `yaw_ned`."""
     c, s = np.cos(yaw_ned), np.sin(yaw_ned)
     return forward * c - right * s, forward * s + right * c
 
 
-def turn_rate_to_ned(omega):
+def turn_rate_to_ned(omega: np.ndarray | float) -> np.ndarray | float:
     """World turn rate (CCW positive) -> NED yaw rate (clockwise positive)."""
     return -omega
 
 
-def turn_rate_from_ned(yaw_rate_ned):
+def turn_rate_from_ned(yaw_rate_ned: np.ndarray | float) -> np.ndarray | float:
     """NED yaw rate (clockwise positive) -> world turn rate (CCW positive)."""
     return -yaw_rate_ned
 
@@ -177,7 +184,7 @@ def turn_rate_from_ned(yaw_rate_ned):
 # Policy action <-> MAVLink setpoint. The agent turns [u, omega] into a setpoint; the emulator
 # turns the setpoint back into [u, omega] and flies step_dynamics, so both directions live here.
 # ---------------------------------------------------------------------------------------------
-def action_to_velocity_setpoint(v: float, psi: float, u: float, omega: float, role: int, dt: float = DT):
+def action_to_velocity_setpoint(v: float, psi: float, u: float, omega: float, role: int, dt: float = DT) -> tuple[float, float, float]:
     """[u, omega] at state (v, psi) -> NED velocity + yaw-rate setpoint (vn, ve, yaw_rate_ned).
 
     The commanded velocity is the speed the vehicle reaches after one step, along the current
@@ -188,7 +195,7 @@ def action_to_velocity_setpoint(v: float, psi: float, u: float, omega: float, ro
     return float(vn), float(ve), float(turn_rate_to_ned(np.clip(omega, -lim.omega_max, lim.omega_max)))
 
 
-def velocity_setpoint_to_action(v: float, v_sp_speed: float, yaw_rate_ned: float, role: int, dt: float = DT):
+def velocity_setpoint_to_action(v: float, v_sp_speed: float, yaw_rate_ned: float, role: int, dt: float = DT) -> tuple[float, float]:
     """Velocity + yaw-rate setpoint -> physical [u, omega] that tracks it within the role's limits."""
     lim = limits_for(role)
     u = float(np.clip((v_sp_speed - v) / dt, -lim.u_max, lim.u_max))
@@ -234,7 +241,9 @@ def obs_dim(profile: str) -> int:
     return 7 + (2 if check_profile(profile) == "extended" else 0)
 
 
-def obstacle_geometry(state: np.ndarray, obstacles: np.ndarray, obstacle_mask: np.ndarray | None = None):
+def obstacle_geometry(
+    state: np.ndarray, obstacles: np.ndarray, obstacle_mask: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Distance to the nearest obstacle centre and its bearing from the vehicle heading (CCW).
 
     state (..., 4) and obstacles (..., O, 2) broadcast over their leading dimensions (insert an
@@ -289,7 +298,9 @@ def sensor_reading(dist: np.ndarray, bearing: np.ndarray) -> tuple[np.ndarray, n
     return np.where(seen, dist, SENSOR_RANGE), np.where(seen, bearing, 0.0)
 
 
-def proximity_reading(state: np.ndarray, obstacles: np.ndarray, obstacle_mask: np.ndarray | None = None):
+def proximity_reading(
+    state: np.ndarray, obstacles: np.ndarray, obstacle_mask: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The `extended` profile's proximity sensor: (range, bearing CCW from heading) of the
     nearest obstacle centre, (SENSOR_RANGE, 0) when none is in range. Shapes as obstacle_geometry."""
     return sensor_reading(*obstacle_geometry(state, obstacles, obstacle_mask))
@@ -386,7 +397,7 @@ def obstacle_distance_sectors(state: np.ndarray, obstacles: np.ndarray) -> np.nd
     return out
 
 
-def reading_from_sectors(distances_cm) -> tuple[float, float]:
+def reading_from_sectors(distances_cm: np.ndarray | Sequence[int]) -> tuple[float, float]:
     """(range m, bearing rad CCW from heading) of the nearest return in an OBSTACLE_DISTANCE
     sector array; nothing in range gives (SENSOR_RANGE, 0)."""
     d = np.asarray(distances_cm, dtype=np.int64)

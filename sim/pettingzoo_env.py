@@ -121,7 +121,9 @@ class SwarmParallelEnv(ParallelEnv):
         obs = self._per_agent(z_l[0], z_f[0])
         return obs, self._infos(RUNNING, None)
 
-    def step(self, actions: dict[str, np.ndarray]):
+    def step(
+        self, actions: dict[str, np.ndarray]
+    ) -> tuple[dict[str, np.ndarray], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict]]:
         if not self.agents:
             raise RuntimeError("step() called on a finished episode: call reset() first")
         unknown = set(actions) - set(self.agents)

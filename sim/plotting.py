@@ -19,7 +19,7 @@ from sim.contract import AIRSPACE_X, AIRSPACE_Y, COLLISION_RADIUS, GOAL_RADIUS  
 from sim.recorder import EpisodeTrajectory  # noqa: E402
 
 
-def closest_pair(record: EpisodeTrajectory):
+def closest_pair(record: EpisodeTrajectory) -> tuple[tuple[np.ndarray, np.ndarray], float, int] | None:
     """((position a, position b), distance, step) of the closest two active vehicles at any step
     end of the episode, or None with fewer than two vehicles."""
     both = np.concatenate([record.leader[1:, None, :2], record.followers[1:, :, :2]], axis=1)

@@ -35,12 +35,12 @@ def _stream(seed, counter, n: int) -> np.ndarray:
         return _mix(key + np.arange(1, n + 1, dtype=np.uint64) * _GOLDEN)
 
 
-def uniform(seed, counter, n: int) -> np.ndarray:
+def uniform(seed: np.ndarray | np.integer | int, counter: np.ndarray | int, n: int) -> np.ndarray:
     """U[0, 1) draws (53-bit) of shape seed.shape + (n,), keyed by (seed, counter, index)."""
     return (_stream(seed, counter, n) >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 
-def normal(seed, counter, n: int) -> np.ndarray:
+def normal(seed: np.ndarray | np.integer | int, counter: np.ndarray | int, n: int) -> np.ndarray:
     """Standard normal draws (Box-Muller on two 32-bit uniforms per word), shape seed.shape + (n,)."""
     m = (n + 1) // 2
     w = _stream(seed, counter, m)
@@ -51,6 +51,6 @@ def normal(seed, counter, n: int) -> np.ndarray:
     return np.concatenate([r * np.cos(u2), r * np.sin(u2)], axis=-1)[..., :n].astype(np.float64)
 
 
-def derive_seed(seed, *parts) -> np.ndarray:
+def derive_seed(seed: np.ndarray | np.integer | int, *parts: np.ndarray | np.integer | int) -> np.ndarray:
     """A child seed (uint64) for a stream, e.g. (slot seed, episode index)."""
     return hash_u64(seed, *parts)

@@ -16,7 +16,7 @@ def eval_slot_seeds(seed: int, n: int) -> np.ndarray:
     return rng.derive_seed(np.uint64(EVAL_SEED_BASE + seed), np.arange(n, dtype=np.uint64))
 
 
-def episode_seed(slot_seed, index: int = 0) -> np.ndarray:
+def episode_seed(slot_seed: np.ndarray | np.integer | int, index: int = 0) -> np.ndarray:
     """Seed of a slot's episode `index` (what BatchedSwarmEnv spawns it from)."""
     return rng.derive_seed(np.asarray(slot_seed, dtype=np.uint64), np.uint64(index))
 

@@ -44,7 +44,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -53,6 +53,9 @@ from sim.contract import (
     COLLISION_RADIUS, DT, FOLLOWER, FOLLOWER_LIMITS, LEADER, LEADER_LIMITS, SENSOR_RANGE, limit_arrays, scale_action,
     unscale_action,
 )
+
+if TYPE_CHECKING:
+    from sim.env import BatchedSwarmEnv
 
 _TOL = 1e-9
 # An unseen teammate may do anything its role allows; we do not know its role, so take the widest.
@@ -371,14 +374,14 @@ def filter_swarm(leader: np.ndarray, followers: np.ndarray, follower_mask: np.nd
                         np.where(keep, res.neighbours, 0).reshape(E, V))
 
 
-def filter_world(world, actions: np.ndarray, params: SafetyParams | None = None) -> FilterResult:
+def filter_world(world: BatchedSwarmEnv, actions: np.ndarray, params: SafetyParams | None = None) -> FilterResult:
     """`filter_swarm` on the state of a batched world (sim.env.BatchedSwarmEnv, or anything with its `leader`,
     `followers`, `follower_mask`, `obstacles` and `obstacle_mask`): physical actions (E, 1 + F, 2) in."""
     return filter_swarm(world.leader, world.followers, world.follower_mask, actions, world.obstacles,
                         world.obstacle_mask, params)
 
 
-def filter_world_normalised(world, actions: np.ndarray, params: SafetyParams | None = None) -> np.ndarray:
+def filter_world_normalised(world: BatchedSwarmEnv, actions: np.ndarray, params: SafetyParams | None = None) -> np.ndarray:
     """The normalised [-1, 1] actions (E, 1 + F, 2) a policy gives, after every vehicle's filter, normalised again
     and in the input's dtype: what a batched world steps when its vehicles fly the filter (training, demos)."""
     flown = filter_world(world, scale_action(actions, world.roles), params).action

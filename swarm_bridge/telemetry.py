@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -85,7 +86,7 @@ class VehicleState:
         return p.range_m, p.bearing, True
 
     # ---- updates (each returns nothing; the link calls the one matching the message type) ------------------------
-    def on_heartbeat(self, m) -> None:
+    def on_heartbeat(self, m: Any) -> None:
         if self.family is None:
             self.family = family_for(m.autopilot)
         self.heartbeats += 1
@@ -93,21 +94,21 @@ class VehicleState:
         self.custom_mode = int(m.custom_mode)
         self.mode = self.family.mode_name(self.custom_mode)
 
-    def on_sys_status(self, m) -> None:
+    def on_sys_status(self, m: Any) -> None:
         self.sensors_present = int(m.onboard_control_sensors_present)
         self.sensors_health = int(m.onboard_control_sensors_health)
 
-    def on_extended_sys_state(self, m) -> None:
+    def on_extended_sys_state(self, m: Any) -> None:
         self.landed_state = int(m.landed_state)
 
-    def on_local_position(self, m) -> None:
+    def on_local_position(self, m: Any) -> None:
         x, y, _, alt = ned_to_world(m.x, m.y, m.z, 0.0)
         self.x, self.y, self.altitude = float(x), float(y), float(alt)
         self.v = math.hypot(m.vx, m.vy)
         self.velocity_ne = (float(m.vx), float(m.vy))
         self.t_ms = float(m.time_boot_ms)
 
-    def on_attitude(self, m) -> None:
+    def on_attitude(self, m: Any) -> None:
         self.psi = float(wrap_angle(math.pi / 2 - m.yaw))
         self.attitude_t_ms = float(m.time_boot_ms)
 
@@ -117,19 +118,19 @@ class VehicleState:
             return None
         return self.t_ms + self.utc_offset_ms
 
-    def on_system_time(self, m) -> None:
+    def on_system_time(self, m: Any) -> None:
         """SYSTEM_TIME samples UNIX time and the boot clock at one instant; a UNIX time before 2020 is a clock that
         GPS has not set yet (PX4 sends 0, or its RTC's default, until it has a fix) and is not used."""
         if m.time_unix_usec >= UTC_VALID_AFTER_US:
             self.utc_offset_ms = m.time_unix_usec / 1000.0 - float(m.time_boot_ms)
 
-    def on_global_position(self, m) -> None:
+    def on_global_position(self, m: Any) -> None:
         self.home_amsl = (m.alt - m.relative_alt) / 1000.0
 
-    def on_obstacle_distance(self, m) -> None:
+    def on_obstacle_distance(self, m: Any) -> None:
         self.proximity = ProximityReading(*nearest_obstacle(m), t_ms=m.time_usec / 1000.0)
 
-    def on_distance_sensor(self, m) -> None:
+    def on_distance_sensor(self, m: Any) -> None:
         """A single-beam rangefinder pointing along a yaw rotation (MAV_SENSOR_ROTATION_NONE .. YAW_315)."""
         yaw_rotation = mavlink.MAV_SENSOR_ROTATION_NONE <= m.orientation <= mavlink.MAV_SENSOR_ROTATION_YAW_315
         if not yaw_rotation or m.current_distance >= MAV_DISTANCE_NONE:
@@ -146,7 +147,7 @@ class VehicleState:
         self.proximity = ProximityReading(rng, bearing, float(t))
 
 
-def nearest_obstacle(m) -> tuple[float, float]:
+def nearest_obstacle(m: Any) -> tuple[float, float]:
     """(range m, bearing CCW) of the nearest valid return of an OBSTACLE_DISTANCE message.
 
     The layout the contract's reading_from_sectors expects (72 x 5 deg from straight ahead, body FRD) is read by it;

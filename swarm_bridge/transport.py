@@ -17,7 +17,7 @@ import hashlib
 import socket
 import types
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 from swarm_bridge.mavlink_dialect import mavutil  # MAVLink 2 framing, set before pymavlink loads
 
@@ -43,7 +43,7 @@ def _signing_timestamp(now: float) -> int:
     return int((now - SIGNING_EPOCH) * 100_000)
 
 
-def install_signing(mav, key: bytes, allow_unsigned: bool, counters: TransportCounters, link_id: int = 0,
+def install_signing(mav: Any, key: bytes, allow_unsigned: bool, counters: TransportCounters, link_id: int = 0,
                     wall_clock: Callable[[], float] | None = None) -> None:
     """Sign what `mav` sends; accept only frames signed with `key` (and unsigned ones if `allow_unsigned`).
     A badly signed frame is refused whatever `allow_unsigned` says."""
@@ -57,7 +57,7 @@ def install_signing(mav, key: bytes, allow_unsigned: bool, counters: TransportCo
     sg.timestamp = _signing_timestamp(clock())
     unpack = mav.mav_sign_unpacker
 
-    def check_signature(self, msgbuf, src_system, src_component) -> bool:
+    def check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
         tlow, thigh = unpack.unpack(msgbuf[-12:-6])
         stamp = tlow + (thigh << 32)
         expected = hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6]
@@ -75,7 +75,7 @@ def install_signing(mav, key: bytes, allow_unsigned: bool, counters: TransportCo
         sg.timestamp = max(sg.timestamp, stamp)
         return True
 
-    def allow_unsigned_callback(m, msg_id) -> bool:
+    def allow_unsigned_callback(m: Any, msg_id: int) -> bool:
         # pymavlink asks this for unsigned frames and again for frames whose check failed; only the former may pass
         if m.signing.badsig_count != seen_bad[0]:
             seen_bad[0] = m.signing.badsig_count
@@ -89,7 +89,7 @@ def install_signing(mav, key: bytes, allow_unsigned: bool, counters: TransportCo
     sg.allow_unsigned_callback = allow_unsigned_callback
 
 
-def refresh_signing_clock(mav) -> None:
+def refresh_signing_clock(mav: Any) -> None:
     """Keep the outgoing signing timestamp near wall time (pymavlink only advances it per frame)."""
     import time
 
@@ -167,7 +167,7 @@ class PinnedUdp:
         mav.buf, mav.buf_index, mav.expected_length = bytearray(), 0, mavlink.HEADER_LEN_V1 + 2
         return out
 
-    def recv_msg(self):
+    def recv_msg(self) -> Any | None:
         for _ in range(MAX_READS_PER_WAKE):
             if self._queue:
                 break

@@ -26,7 +26,9 @@ push the vehicle off its track."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -34,6 +36,9 @@ from sim.contract import (limits_for, step_dynamics, turn_rate_from_ned, wrap_an
                           yaw_setpoint_to_turn_rate)
 from sim.emulator.setpoints import Setpoint, setpoint_control
 from sim.emulator.wind import WindConfig, WindField
+
+if TYPE_CHECKING:
+    from sim.emulator.vehicle import Vehicle
 
 AIRFRAMES = ("unicycle", "multirotor")
 G = 9.80665  # m/s^2
@@ -320,7 +325,7 @@ class MultirotorFleet:
         return self.vel
 
 
-def make_fleet(cfg: AirframeConfig, roles: np.ndarray, vehicles) -> UnicycleFleet | MultirotorFleet:
+def make_fleet(cfg: AirframeConfig, roles: np.ndarray, vehicles: Sequence[Vehicle]) -> UnicycleFleet | MultirotorFleet:
     """The fleet stepper of an airframe configuration."""
     wind = WindField(cfg.wind, len(roles)) if cfg.wind.enabled else None
     if cfg.kind == "unicycle":

@@ -12,6 +12,7 @@ import asyncio
 import json
 import signal
 import sys
+from typing import NoReturn
 
 from sim.emulator.emulator import Emulator, EmulatorConfig
 from sim.emulator.telemetry import Geodetic
@@ -29,7 +30,7 @@ def _rate(text: str) -> tuple[str, float]:
 class _Parser(argparse.ArgumentParser):
     """argparse, but a usage error is one line (the usage text is what --help is for)."""
 
-    def error(self, message: str):
+    def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 

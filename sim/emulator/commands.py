@@ -5,11 +5,14 @@ Every command gets a COMMAND_ACK (the caller sends it); commands not implemented
 from __future__ import annotations
 
 import math
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 from sim.emulator.mavlink import (RESULT_ACCEPTED, RESULT_DENIED, RESULT_UNSUPPORTED, mavlink)
 from sim.emulator.telemetry import NAME_BY_ID, StreamSchedule
 from sim.emulator.vehicle import FORCE_DISARM_MAGIC, Vehicle
+
+if TYPE_CHECKING:
+    from sim.emulator.transport import Link
 
 
 class VehicleContext(Protocol):
@@ -20,7 +23,7 @@ class VehicleContext(Protocol):
     emu_time: float
     now_wall: float
 
-    def send_named(self, name: str, link) -> None: ...
+    def send_named(self, name: str, link: Link) -> None: ...
 
 
 def _mode_result(ctx: VehicleContext, mode: str | None) -> int:
@@ -54,7 +57,7 @@ def _request_message(ctx: VehicleContext, link, msg_id: float) -> int:
     return RESULT_ACCEPTED
 
 
-def handle_command(ctx: VehicleContext, link, command: int, p: list[float]) -> int:
+def handle_command(ctx: VehicleContext, link: Link, command: int, p: list[float]) -> int:
     """Carry out one command (p = param1..param7) and return its MAV_RESULT."""
     veh = ctx.vehicle
     if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
@@ -88,7 +91,7 @@ def handle_command(ctx: VehicleContext, link, command: int, p: list[float]) -> i
     return RESULT_UNSUPPORTED
 
 
-def handle_set_mode(ctx: VehicleContext, msg) -> int:
+def handle_set_mode(ctx: VehicleContext, msg: mavlink.MAVLink_set_mode_message) -> int:
     """The SET_MODE message (deprecated but still sent by MAVProxy and pymavlink's set_mode)."""
     if not int(msg.base_mode) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
         return RESULT_UNSUPPORTED

@@ -19,7 +19,7 @@ from sim.emulator.mavlink import mavlink
 try:
     from fastcrc.crc16 import mcrf4xx  # what pymavlink itself uses when it is installed (a pymavlink dependency)
 except ImportError:  # pragma: no cover - pymavlink's pure-Python CRC then
-    def mcrf4xx(data, initial: int | None = None) -> int:
+    def mcrf4xx(data: bytes | bytearray | memoryview, initial: int | None = None) -> int:
         crc = mavlink.x25crc()
         if initial is not None:
             crc.crc = initial

@@ -11,8 +11,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from sim.emulator.mavlink import mavlink
+
+if TYPE_CHECKING:
+    from sim.emulator.transport import Link
 
 MISSION, FENCE, RALLY, ALL = (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_FENCE,
                               mavlink.MAV_MISSION_TYPE_RALLY, mavlink.MAV_MISSION_TYPE_ALL)
@@ -80,7 +84,7 @@ class MissionStore:
         up.deadline = now_wall + REQUEST_RETRY_S
 
     # ---- upload ----------------------------------------------------------------------------------------------
-    def on_count(self, link, msg, partner: tuple[int, int], now_wall: float) -> None:
+    def on_count(self, link: Link, msg: mavlink.MAVLink_mission_count_message, partner: tuple[int, int], now_wall: float) -> None:
         mtype, count = int(getattr(msg, "mission_type", MISSION)), int(msg.count)
         if mtype not in self.items:
             self._ack(link, partner, mtype, mavlink.MAV_MISSION_UNSUPPORTED)
@@ -96,7 +100,8 @@ class MissionStore:
         self.upload = Upload(mtype, count, partner, link)  # a new COUNT restarts any upload in progress
         self._request(now_wall)
 
-    def on_item(self, link, msg, partner: tuple[int, int], now_wall: float, is_int: bool) -> None:
+    def on_item(self, link: Link, msg: mavlink.MAVLink_mission_item_message | mavlink.MAVLink_mission_item_int_message,
+                partner: tuple[int, int], now_wall: float, is_int: bool) -> None:
         mtype = int(getattr(msg, "mission_type", MISSION))
         up = self.upload
         if up is None or up.mission_type != mtype or up.partner != partner:
@@ -170,14 +175,15 @@ class MissionStore:
         self._request(now_wall)
 
     # ---- download and housekeeping ---------------------------------------------------------------------------
-    def on_request_list(self, link, msg, partner: tuple[int, int]) -> None:
+    def on_request_list(self, link: Link, msg: mavlink.MAVLink_mission_request_list_message, partner: tuple[int, int]) -> None:
         mtype = int(getattr(msg, "mission_type", MISSION))
         if mtype not in self.items:
             self._ack(link, partner, mtype, mavlink.MAV_MISSION_UNSUPPORTED)
             return
         link.send(link.mav.mission_count_encode(partner[0], partner[1], len(self.items[mtype]), mtype))
 
-    def on_request(self, link, msg, partner: tuple[int, int], is_int: bool) -> None:
+    def on_request(self, link: Link, msg: mavlink.MAVLink_mission_request_message | mavlink.MAVLink_mission_request_int_message,
+                   partner: tuple[int, int], is_int: bool) -> None:
         mtype, seq = int(getattr(msg, "mission_type", MISSION)), int(msg.seq)
         if mtype not in self.items:
             self._ack(link, partner, mtype, mavlink.MAV_MISSION_UNSUPPORTED)
@@ -196,7 +202,7 @@ class MissionStore:
             link.send(link.mav.mission_item_encode(partner[0], partner[1], seq, it.frame, it.command, current,
                                                    it.autocontinue, *it.params, it.x / s, it.y / s, it.z, mtype))
 
-    def on_clear_all(self, link, msg, partner: tuple[int, int]) -> None:
+    def on_clear_all(self, link: Link, msg: mavlink.MAVLink_mission_clear_all_message, partner: tuple[int, int]) -> None:
         mtype = int(getattr(msg, "mission_type", MISSION))
         if mtype == ALL:
             for k in self.items:
@@ -211,7 +217,7 @@ class MissionStore:
         self.current = 0
         self._ack(link, partner, mtype, ACCEPTED)
 
-    def on_set_current(self, link, msg, partner: tuple[int, int]) -> bool:
+    def on_set_current(self, link: Link, msg: mavlink.MAVLink_mission_set_current_message, partner: tuple[int, int]) -> bool:
         """MISSION_SET_CURRENT: answered with MISSION_CURRENT (or an ACK when the item does not exist)."""
         seq = int(msg.seq)
         if not 0 <= seq < len(self.items[MISSION]):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 from typing import TYPE_CHECKING
@@ -89,7 +90,7 @@ class ParamTable:
             p.value = value
         return found
 
-    def items(self):
+    def items(self) -> Iterator[tuple[int, Param]]:
         return enumerate(self._params)
 
 

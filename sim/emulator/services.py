@@ -6,8 +6,13 @@ from __future__ import annotations
 
 import math
 import time
+from typing import TYPE_CHECKING
 
-from sim.emulator.params import ParamTable
+from sim.emulator.params import Param, ParamTable
+
+if TYPE_CHECKING:
+    from sim.emulator.mavlink import mavlink
+    from sim.emulator.transport import Link
 
 FTP_NAK = 129
 FTP_OPEN_FILE_RO = 4
@@ -21,16 +26,16 @@ def _param_id(raw) -> str:
     return str(raw).split("\x00", 1)[0]
 
 
-def send_param(link, table: ParamTable, index: int, param) -> None:
+def send_param(link: Link, table: ParamTable, index: int, param: Param) -> None:
     link.send(link.mav.param_value_encode(param.name.encode(), table.encode(param), param.type, len(table), index))
 
 
-def param_request_list(link, table: ParamTable) -> None:
+def param_request_list(link: Link, table: ParamTable) -> None:
     for i, p in table.items():
         send_param(link, table, i, p)
 
 
-def param_request_read(link, table: ParamTable, msg) -> bool:
+def param_request_read(link: Link, table: ParamTable, msg: mavlink.MAVLink_param_request_read_message) -> bool:
     found = table.lookup(_param_id(msg.param_id), int(msg.param_index))
     if found is None:
         return False
@@ -38,7 +43,7 @@ def param_request_read(link, table: ParamTable, msg) -> bool:
     return True
 
 
-def param_set(link, table: ParamTable, msg) -> bool:
+def param_set(link: Link, table: ParamTable, msg: mavlink.MAVLink_param_set_message) -> bool:
     """Apply a PARAM_SET and echo the parameter (its unchanged value when the set was refused)."""
     value = float(msg.param_value)
     found = table.set(_param_id(msg.param_id), value, int(msg.param_type))
@@ -48,7 +53,7 @@ def param_set(link, table: ParamTable, msg) -> bool:
     return math.isfinite(value)
 
 
-def ftp_decline(link, msg, src_system: int, src_component: int) -> None:
+def ftp_decline(link: Link, msg: mavlink.MAVLink_file_transfer_protocol_message, src_system: int, src_component: int) -> None:
     """NAK every FTP request: MAVProxy and MAVSDK then fall back to the parameter protocol."""
     payload = bytes(msg.payload)
     if len(payload) < 12:
@@ -66,11 +71,11 @@ def ftp_decline(link, msg, src_system: int, src_component: int) -> None:
     link.send(link.mav.file_transfer_protocol_encode(0, src_system, src_component, list(reply)))
 
 
-def ping(link, msg, src_system: int, src_component: int) -> None:
+def ping(link: Link, msg: mavlink.MAVLink_ping_message, src_system: int, src_component: int) -> None:
     if int(msg.target_system) == 0:  # a request (a reply would name us)
         link.send(link.mav.ping_encode(int(msg.time_usec), int(msg.seq), src_system, src_component))
 
 
-def timesync(link, msg) -> None:
+def timesync(link: Link, msg: mavlink.MAVLink_timesync_message) -> None:
     if int(msg.tc1) == 0:  # a request: answer with our clock in tc1 and their ts1 echoed
         link.send(link.mav.timesync_encode(time.monotonic_ns(), int(msg.ts1)))

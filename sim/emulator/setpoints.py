@@ -67,7 +67,7 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
-def decode_setpoint(msg, yaw_ned_now: float, altitude_now: float,
+def decode_setpoint(msg: mavlink.MAVLink_set_position_target_local_ned_message, yaw_ned_now: float, altitude_now: float,
                     position_now: tuple[float, float] = (0.0, 0.0)) -> Setpoint:
     """Validate a SET_POSITION_TARGET_LOCAL_NED and express it in the world frame (body frames rotated by the
     current yaw; offset and body frames' positions relative to `position_now`, world x, y). Raises SetpointRejected

@@ -8,8 +8,13 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sim.signing_keys import load_key
+
+if TYPE_CHECKING:
+    from sim.emulator.mavlink import mavlink
+    from sim.emulator.transport import LinkCounters
 
 SIGNING_EPOCH = 1_420_070_400  # 2015-01-01 UTC, the MAVLink signing timestamp origin
 
@@ -32,7 +37,7 @@ class SigningPolicy:
     allow_unsigned: bool = False
     link_id: int = 0
 
-    def install(self, mav, counters) -> None:
+    def install(self, mav: mavlink.MAVLink, counters: LinkCounters) -> None:
         """Sign everything `mav` sends and check what it receives; rejections are counted by the caller."""
         if len(self.key) != 32:
             raise ValueError("signing key must be 32 bytes")
@@ -42,7 +47,7 @@ class SigningPolicy:
         mav.signing.timestamp = signing_timestamp()
         seen_bad = [0]
 
-        def allow(m, msg_id: int) -> bool:
+        def allow(m: mavlink.MAVLink, msg_id: int) -> bool:
             # pymavlink asks this for unsigned frames and for frames whose signature failed; the latter show up as
             # a new badsig count, and are refused whatever the policy.
             if m.signing.badsig_count != seen_bad[0]:

@@ -91,7 +91,7 @@ def _ned(s: Snapshot):
     return float(n), float(e), float(d), float(yaw), float(vn), float(ve), -s.vehicle.climb_rate_now
 
 
-def heartbeat(mav, s: Snapshot):
+def heartbeat(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_heartbeat_message:
     veh = s.vehicle
     base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     if veh.armed:
@@ -101,21 +101,21 @@ def heartbeat(mav, s: Snapshot):
                                 veh.flavour.custom_mode(veh.mode), status)
 
 
-def sys_status(mav, s: Snapshot):
+def sys_status(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_sys_status_message:
     return mav.sys_status_encode(SENSORS, SENSORS, SENSORS, 200, 16_200, 500, 100, 0, 0, 0, 0, 0, 0)
 
 
-def attitude(mav, s: Snapshot):
+def attitude(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_attitude_message:
     _, _, _, yaw, _, _, _ = _ned(s)
     return mav.attitude_encode(s.boot_ms, s.tilt[0], s.tilt[1], yaw, 0.0, 0.0, float(turn_rate_to_ned(s.omega)))
 
 
-def local_position_ned(mav, s: Snapshot):
+def local_position_ned(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_local_position_ned_message:
     n, e, d, _, vn, ve, vd = _ned(s)
     return mav.local_position_ned_encode(s.boot_ms, n, e, d, vn, ve, vd)
 
 
-def global_position_int(mav, s: Snapshot):
+def global_position_int(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_global_position_int_message:
     n, e, d, yaw, vn, ve, vd = _ned(s)
     lat, lon = s.home.to_global(n, e)
     hdg = int(round(math.degrees(yaw) * 100)) % 36000
@@ -123,7 +123,7 @@ def global_position_int(mav, s: Snapshot):
                                           int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)), hdg)
 
 
-def gps_raw_int(mav, s: Snapshot):
+def gps_raw_int(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_gps_raw_int_message:
     n, e, d, yaw, vn, ve, _ = _ned(s)
     lat, lon = s.home.to_global(n, e)
     cog = int(round(math.degrees(math.atan2(ve, vn)) * 100)) % 36000 if math.hypot(vn, ve) > 0.1 else 65535
@@ -131,17 +131,17 @@ def gps_raw_int(mav, s: Snapshot):
                                   80, 120, int(round(math.hypot(vn, ve) * 100)), cog, 14)
 
 
-def system_time(mav, s: Snapshot):
+def system_time(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_system_time_message:
     """SYSTEM_TIME: UNIX time as a GPS receiver sets it (the same for every vehicle) and this vehicle's boot clock,
     sampled at one instant, so a receiver can map the one onto the other (swarm_bridge: sample ages on the bus)."""
     return mav.system_time_encode(s.utc_epoch_us + s.boot_ms * 1000, s.boot_ms & 0xFFFFFFFF)
 
 
-def extended_sys_state(mav, s: Snapshot):
+def extended_sys_state(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_extended_sys_state_message:
     return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, s.vehicle.landed_state)
 
 
-def home_position(mav, s: Snapshot):
+def home_position(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_home_position_message:
     x, y, _, psi = (float(a) for a in s.spawn)
     n, e, _, _ = world_to_ned(x, y, psi, 0.0)
     lat, lon = s.home.to_global(float(n), float(e))
@@ -149,14 +149,14 @@ def home_position(mav, s: Snapshot):
                                     0.0, 0.0, 0.0, s.boot_ms * 1000)
 
 
-def obstacle_distance(mav, s: Snapshot):
+def obstacle_distance(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_obstacle_distance_message:
     sectors = obstacle_distance_sectors(s.state, s.obstacles)
     return mav.obstacle_distance_encode(s.boot_ms * 1000, mavlink.MAV_DISTANCE_SENSOR_LASER, sectors.tolist(),
                                         int(SECTOR_WIDTH_DEG), SENSOR_MIN_CM, SENSOR_MAX_CM, float(SECTOR_WIDTH_DEG),
                                         0.0, mavlink.MAV_FRAME_BODY_FRD)
 
 
-def autopilot_version(mav, s: Snapshot):
+def autopilot_version(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_autopilot_version_message:
     px4 = s.vehicle.flavour.name == "px4"
     caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
             | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE

@@ -101,7 +101,7 @@ class Link:
             except OSError:  # nobody listening, buffer full: UDP drops, so do we
                 self.counters.send_errors += n
 
-    def send(self, msg) -> None:
+    def send(self, msg: mavlink.MAVLink_message) -> None:
         self.mav.send(msg)
 
     def refresh_signing_clock(self) -> None:

@@ -43,6 +43,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from types import FrameType
 
 MAX_DATAGRAM = 65_535
 # Zenoh 1.x transport messages (zenoh-protocol, transport/mod.rs): the id in the header's low 5 bits; a FRAME's
@@ -286,10 +287,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"impair: {exc}", file=sys.stderr)
         return 2
 
-    def stop(signum, frame):
+    def stop(signum: int, frame: FrameType | None) -> None:
         relay.running = False
 
-    def switch(signum, frame):
+    def switch(signum: int, frame: FrameType | None) -> None:
         relay.enabled = signum == signal.SIGUSR1
 
     signal.signal(signal.SIGTERM, stop)

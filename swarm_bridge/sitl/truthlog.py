@@ -9,13 +9,16 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from sim.events import OUTCOME_NAMES, RUNNING
 from sim.metrics import EpisodeRecord, score_trajectory
 from sim.worlds import WorldConfig, build_world
+
+if TYPE_CHECKING:
+    from sim.recorder import EpisodeTrajectory
 
 
 @dataclass
@@ -92,7 +95,7 @@ class TruthLog:
         return score_trajectory(a["leader"], a["followers"], a["follower_mask"], a["goal"], a["obstacles"],
                                 outcome=outcome, seed=seed, world=world)
 
-    def trajectory(self, record: EpisodeRecord, world: str):
+    def trajectory(self, record: EpisodeRecord, world: str) -> EpisodeTrajectory:
         """An EpisodeTrajectory for sim.plotting.plot_episode."""
         from sim.recorder import EpisodeTrajectory  # sim.recorder pulls in the env; only needed for pictures
 
