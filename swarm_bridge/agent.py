@@ -137,6 +137,7 @@ class Agent:
         self.seq = 0
         self.ticks = 0
         self.policy_ticks = 0
+        self.ticks_skipped = 0  # control periods that passed without a tick: telemetry lost or read late (a stall)
         # the staleness failsafe's work, per policy tick: teammates masked (of the swarm size, or of those
         # ever heard), and ticks a follower flew with its leader masked (older than stale_s, within leader_lost_s)
         self.masked = {"teammates": 0, "leader": 0}
@@ -187,7 +188,7 @@ class Agent:
                 "mode": st.mode, "armed": st.armed, "t_ms": st.t_ms, "seq": self.seq,
                 "x": _num(st.x), "y": _num(st.y), "speed": _num(st.v), "psi": _num(st.psi), "alt": _num(st.altitude),
                 "setpoints": self.link.counters.sent_setpoints, "policy_ticks": self.policy_ticks,
-                "safety": self._safety_status(), "masked": dict(self.masked),
+                "ticks_skipped": self.ticks_skipped, "safety": self._safety_status(), "masked": dict(self.masked),
                 "bus": self.bus.counters(), "link": self.link.counter_dict(), "signed_bus": self.auth is not None,
                 "leader_heard": None if self.role == LEADER else self.bus.leader_heard(st.t_ms, self.leader_lost_ms)}
 
@@ -407,7 +408,10 @@ class Agent:
         nxt = self._next_tick_ms
         if nxt is not None and t < nxt - 1.0:  # 1 ms: time_boot_ms is rounded
             return
-        # keep the phase; after a gap (a lost message, a stalled loop) re-anchor instead of bursting
+        # keep the phase; after a gap (a lost message, a stalled loop) re-anchor instead of bursting, and count the
+        # periods the gap swallowed, so that a starved agent says how many ticks it did not fly
+        if nxt is not None and t >= nxt + self.period_ms:
+            self.ticks_skipped += int((t - nxt + 1.0) // self.period_ms)
         self._next_tick_ms = t + self.period_ms if nxt is None or t >= nxt + self.period_ms else nxt + self.period_ms
         self._tick(arrived)
 

@@ -133,11 +133,18 @@ async def test_swarm_takes_off_flies_policy_and_holds_on_mission_end(swarm_facto
     # the tick follows the vehicle clock: rate_hz ticks per second of the leader's own clock (time_boot_ms as it has
     # read it), over 2 s of it; against the emulator's episode clock instead, a busy process that has not yet read
     # its last few hundred milliseconds of telemetry would look like one that ticks slowly
+    # A stalled process loses periods (it re-anchors rather than burst; in one CI run 13 of 136 in a window that a
+    # stall of the test's own loop stretched to 13.6 s of vehicle time): every period is then either a tick or counted
+    # as skipped, and most are ticks.
     lead = s.agents[0]
-    ticks0, t0_ms = lead.policy_ticks, lead.link.state.t_ms  # read together: the agents run on this event loop
+    # read together: the agents run on this event loop
+    ticks0, skipped0, t0_ms = lead.policy_ticks, lead.ticks_skipped, lead.link.state.t_ms
     await s.wait(lambda: lead.link.state.t_ms - t0_ms >= 2000.0, 15, "2 s more of the leader's clock")
-    ticks1, t1_ms = lead.policy_ticks, lead.link.state.t_ms
-    assert ticks1 - ticks0 == pytest.approx((t1_ms - t0_ms) / lead.period_ms, abs=2), (ticks1 - ticks0, t1_ms - t0_ms)
+    ticks1, skipped1, t1_ms = lead.policy_ticks, lead.ticks_skipped, lead.link.state.t_ms
+    periods = (t1_ms - t0_ms) / lead.period_ms
+    seen = (ticks1 - ticks0, skipped1 - skipped0, t1_ms - t0_ms)
+    assert (ticks1 - ticks0) + (skipped1 - skipped0) == pytest.approx(periods, abs=2), seen
+    assert ticks1 - ticks0 >= 0.5 * periods, seen
     # each agent heard every teammate on the bus, every sample signed and verified
     for a in s.agents:
         assert set(a.bus.teammates) == {b.cfg.uav_id for b in s.agents} - {a.cfg.uav_id}

@@ -63,7 +63,8 @@ def port_free(port: int, kind: int) -> bool:
 def test_main_command_scores_plots_and_leaves_nothing_behind(tmp_path):
     """The README's main job (shipped policy, world5, six agents), cut to one short episode."""
     out = tmp_path / "sitl"
-    r = subprocess.run(MAIN + ["--episodes", "1", "--speed", "10", "--episode-steps", "60", "--out", str(out)],
+    # speed 5: at 10, on a CI machine slower than usual, six agents answered late enough that the episode never started
+    r = subprocess.run(MAIN + ["--episodes", "1", "--speed", "5", "--episode-steps", "60", "--out", str(out)],
                        capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stdout + r.stderr
     assert re.search(r"episode 1/1 seed \d+: \w+ after \d+ steps", r.stdout), r.stdout

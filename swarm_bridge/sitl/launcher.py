@@ -366,13 +366,16 @@ class SitlRun:
                                 and s.get("reason") not in ("mission ended",) and s.get("state") == "holding"})
             safety = {k: sum(int(statuses.get(i, {}).get("safety", {}).get(k, 0)) for i in ids)
                       for k in ("ticks", "interventions", "infeasible")}
-            agent_states = {str(i): {k: statuses.get(i, {}).get(k) for k in
-                                     ("state", "reason", "t_ms", "policy_ticks", "masked", "leader_heard")} for i in ids}
+            agent_states = {str(i): {k: statuses.get(i, {}).get(k) for k in ("state", "reason", "t_ms", "policy_ticks",
+                                                                              "ticks_skipped", "masked", "leader_heard")}
+                            for i in ids}
             self.children.stop(agents)
             timing = self._stop_emulator(emu)
             truth.poll()
-            if not truth.steps:
-                raise EpisodeError("the episode never started (no step in the truth log)")
+            if not truth.steps:  # say what the agents were doing: the clock starts once all fly setpoints at once
+                states = ", ".join(f"uav {i} {a['state']}{f' ({r})' if (r := a.get('reason')) else ''}"
+                                   for i, a in agent_states.items())
+                raise EpisodeError(f"the episode never started (no step in the truth log); the agents: {states}")
             record = truth.score(seed=seed, world=self.world)
             if o.plots:
                 self._plot(truth, record, ep_dir)
