@@ -81,6 +81,18 @@ def sitl_condition(policy: str, world: str, episodes: int, seed: int, speed: flo
     return json.loads((out / "summary.json").read_text())
 
 
+def sitl_timing(s: dict) -> dict | None:
+    """Whether a SITL condition flew on the flight stack's timing (swarm-sitl's own verdict, docs/emulator.md,
+    "Keeping up"): the emulator kept its clock and the agents answered in time. None for the simulator."""
+    t = s.get("timing")
+    if t is None:
+        return None
+    return {"ok": bool(t.get("ok")), "episodes_behind": len(t.get("episodes_behind", [])),
+            "episodes_agents_late": len(t.get("episodes_agents_late", [])),
+            "episodes_unmeasured": len(t.get("episodes_unmeasured", [])),
+            "max_setpoint_late_share": t.get("max_setpoint_late_share")}
+
+
 def row(name: str, s: dict) -> dict:
     """The figures of one condition."""
     sep = s.get("min_separation") or {}
@@ -88,7 +100,7 @@ def row(name: str, s: dict) -> dict:
     return {"condition": name, "description": CONDITIONS[name][0], "episodes": episodes,
             "errors": len(s.get("errors", [])), "sr": s.get("sr"), "sr_ci": s.get("sr_ci"), "fkr": s.get("fkr"),
             "fkr_ci": s.get("fkr_ci"), "min_separation_mean": sep.get("mean"), "min_separation_min": sep.get("min"),
-            "outcomes": s.get("collisions_by_cause"), "wall_s": s.get("wall_s"),
+            "outcomes": s.get("collisions_by_cause"), "wall_s": s.get("wall_s"), "timing": sitl_timing(s),
             "wall_s_per_episode": round(s["wall_s"] / max(episodes, 1), 1) if s.get("wall_s") is not None else None}
 
 
@@ -106,6 +118,14 @@ def paired_fkr(base: dict, comp: dict, rounds: int = 10000) -> dict | None:
     return {"episodes": len(d), "fkr_gain_mean": round(float(d.mean()), 4),
             "fkr_gain_ci": [round(float(x), 4) for x in np.percentile(boot, [2.5, 97.5])],
             "episodes_improved": int((d > 0).sum())}
+
+
+def timing_note(t: dict | None) -> str:
+    """What a condition's row must say when it did not fly on the flight stack's timing."""
+    if t is None or t["ok"]:
+        return ""
+    return (f"; TIMING NOT KEPT (emulator behind in {t['episodes_behind']}, agents late in "
+            f"{t['episodes_agents_late']}, unmeasured {t['episodes_unmeasured']} episodes)")
 
 
 def fmt(x, spec: str) -> str:
@@ -181,8 +201,8 @@ def main() -> None:
         print(f"{name:<18} {r['episodes']:>8} {fmt(r['sr'], '6.2f')} {fmt(r['fkr'], '7.3f')} "
               f"{fmt(r['min_separation_mean'], '9.1f')} {fmt(r['min_separation_min'], '8.1f')} "
               f"{fmt(r['wall_s_per_episode'], '10.1f')}  SR {fmt(r['sr_vs_sim_pp'], '+.1f')} pp, "
-              f"FKR {fmt(r['fkr_vs_sim_pp'], '+.1f')} pp" + (f", {r['errors']} SITL errors" if r["errors"] else ""),
-              flush=True)
+              f"FKR {fmt(r['fkr_vs_sim_pp'], '+.1f')} pp" + (f", {r['errors']} SITL errors" if r["errors"] else "")
+              + timing_note(r["timing"]), flush=True)
     base = next((r for r in rows if r["condition"] == "sitl_unicycle"), None)
     for r in rows:  # against the SITL baseline of this run: what the dynamics cost, SITL's own gap aside
         r["sr_vs_sitl_unicycle_pp"] = (None if base is None or r["sr"] is None or base["sr"] is None
@@ -198,8 +218,12 @@ def main() -> None:
                 print(f"{r['condition']}: FKR {p['fkr_gain_mean']:+.3f} per episode over {base} "
                       f"[{p['fkr_gain_ci'][0]:+.3f}, {p['fkr_gain_ci'][1]:+.3f}], better in {p['episodes_improved']} of "
                       f"{p['episodes']}")
+    untimed = [r["condition"] for r in rows if r["timing"] is not None and not r["timing"]["ok"]]
+    if untimed:  # the figures stay (they are what flew), flagged: they do not describe the flight stack's timing
+        print(f"warning: {', '.join(untimed)} did not keep the flight stack's timing at --speed {a.speed:g}; rerun "
+              "them at a lower --speed or on a quieter machine", file=sys.stderr, flush=True)
     doc = {"policy": a.policy, "world": a.world, "episodes_per_condition": a.episodes, "speed": a.speed, "seed": a.seed,
-           "safety": a.safety,
+           "safety": a.safety, "timing_ok": not untimed,
            "wind": {"speed": 3.0, "from_deg": 45.0, "gust": 1.5, "gust_tau": 2.0},
            "conditions": {r["condition"]: r for r in rows}, "wall_s": round(time.monotonic() - t0, 1)}
     (out / "robustness_dynamics.json").write_text(json.dumps(doc, indent=2))
