@@ -18,7 +18,12 @@ them. A run that fails is reported with its log's last lines and not retried; th
 
 The queue writes its pid to RUNS/queue.pid while it runs (`kill $(cat runs/compare/queue.pid)` stops it), and a
 second queue on the same RUNS is refused while the first is alive: two would train the same runs at once. --nice N
-starts every run N steps nicer than the queue, so that other work on the machine keeps its share of the cores."""
+starts every run N steps nicer than the queue, so that other work on the machine keeps its share of the cores.
+
+--threads T gives each run T threads (run.threads, set on every start and resume, so the run's config.json and
+resumes.jsonl record it) and, by default, CPUs / T lanes: fewer runs at once, each sooner (docs/methods.md
+measures the gain). The thread count changes only the order of floating-point sums, so a seed trained on two
+threads is the same experiment, not the same bits."""
 
 from __future__ import annotations
 
@@ -100,8 +105,10 @@ def plan(methods: list[str], seeds: list[int], runs: Path, sealed: Path, budget:
 class Queue:
     """Lanes that each take the next waiting job, run it to its end and seal it."""
 
-    def __init__(self, jobs: list[Job], lanes: int, extra: list[str], report_every_s: float, nice: int = 0) -> None:
+    def __init__(self, jobs: list[Job], lanes: int, extra: list[str], report_every_s: float, nice: int = 0,
+                 threads: int = 1) -> None:
         self.jobs, self.lanes, self.extra, self.report_every_s, self.nice = jobs, lanes, extra, report_every_s, nice
+        self.threads = threads
         self.lock = threading.RLock()  # re-entrant: the SIGTERM handler runs on the main thread, which may hold it
         self.children: dict[str, subprocess.Popen] = {}
         self.stopping = False
@@ -134,12 +141,14 @@ class Queue:
             cmd += ["--resume"]
         else:
             cmd += ["--config", str(config_path(job.method)), "--seed", str(job.seed)]
-        return cmd + ["--max-updates", str(job.budget)] + self.extra
+        # run.threads set on every start and resume, so that the run's own record (config.json, resumes.jsonl) says it
+        return cmd + ["--max-updates", str(job.budget), "--set", f"run.threads={self.threads}"] + self.extra
 
     def _run(self, job: Job) -> None:
         job.folder.parent.mkdir(parents=True, exist_ok=True)
         cmd = self._command(job)
-        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", PYTHONPATH=str(ROOT))
+        threads = str(self.threads)
+        env = dict(os.environ, OMP_NUM_THREADS=threads, MKL_NUM_THREADS=threads, PYTHONPATH=str(ROOT))
         with open(job.folder.parent / f"seed{job.seed}.log", "a") as log:
             log.write(f"# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
             with self.lock:
@@ -152,7 +161,7 @@ class Queue:
                     # is still importing torch when this lands.
                     os.setpriority(os.PRIO_PROCESS, child.pid, os.getpriority(os.PRIO_PROCESS, 0) + self.nice)
                 self.children[job.name] = child
-            nice = f", nice +{self.nice}" if self.nice else ""
+            nice = (f", nice +{self.nice}" if self.nice else "") + (f", {self.threads} threads" if self.threads > 1 else "")
             self.say(f"{job.name}: {'resumed' if '--resume' in cmd else 'started'} (pid {child.pid}{nice}), budget {job.budget} updates")
             for line in child.stdout:
                 log.write(line)
@@ -232,7 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--methods", default=",".join(LEARNED), help="comma-separated learned methods")
     ap.add_argument("--seeds", default="1,2,3", help="comma-separated training seeds")
-    ap.add_argument("--lanes", type=int, default=os.cpu_count() or 1, help="runs at once, one thread each (default: CPUs)")
+    ap.add_argument("--lanes", type=int, help="runs at once (default: CPUs / --threads)")
+    ap.add_argument("--threads", type=int, default=1, metavar="T", help="threads per run (default 1; see below)")
     ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "compare", help="run folders: RUNS/<method>/seed<S>")
     ap.add_argument("--sealed", type=Path, default=ROOT / "results" / "compare" / "sealed", help="sealed runs")
     ap.add_argument("--report-every", type=float, default=300.0, metavar="S", help="progress report period (s)")
@@ -246,6 +256,12 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:
         print(f"train_comparison: --seeds {args.seeds!r}: expected comma-separated integers", file=sys.stderr)
         return 2
+    cpus = os.cpu_count() or 1
+    if not 1 <= args.threads <= cpus:
+        print(f"train_comparison: --threads {args.threads}: expected 1 to {cpus} (this machine's CPUs)", file=sys.stderr)
+        return 2
+    if args.lanes is None:
+        args.lanes = max(1, cpus // args.threads)
     if args.lanes < 1:
         print(f"train_comparison: --lanes {args.lanes}: expected at least 1", file=sys.stderr)
         return 2
@@ -263,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"train_comparison: a queue is already running on {args.runs} (pid {other}, {pid_file}); "
               f"stop it first (kill {other})", file=sys.stderr)
         return 2
-    queue = Queue(jobs, args.lanes, ["--smoke"] if args.smoke else [], args.report_every, args.nice)
+    queue = Queue(jobs, args.lanes, ["--smoke"] if args.smoke else [], args.report_every, args.nice, args.threads)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, queue.stop)
     pid_file.parent.mkdir(parents=True, exist_ok=True)

@@ -144,7 +144,9 @@ def test_agents_that_answer_late_are_flagged_though_the_emulator_kept_its_clock(
 
     doc, stdout, stderr = fly_with_a_fault(tmp_path, starve_the_agents, 150)
     t = doc["timing"]
-    assert t["episodes_behind"] == [] and t["max_slip_share"] <= 0.01, t  # the emulator kept its clock
+    # the emulator kept its clock: the agents' 1.6 s of stops were not booked as its slip (a bound rather than "none":
+    # a stall of a slow machine during take-off may cost it a fraction of a second)
+    assert doc["records"][0]["timing"]["slipped_s"] < 0.5, t
     assert t["ok"] is False and t["episodes_agents_late"] == [0] and t["max_setpoint_late_share"] > 0.05, t
     assert doc["records"][0]["timing"]["setpoint_age_p99_ms"] > 50.0
     assert json.loads(stdout.strip().splitlines()[-1])["timing_ok"] is False

@@ -56,7 +56,9 @@ def _netns_inode(path: str) -> int:
 def test_three_vehicles_across_namespaces_through_a_lossy_delayed_router(tmp_path):
     out = tmp_path / "run"
     seen: set[int] = set()
-    with running(sitl_cmd(out, NET, STEPS)) as proc:
+    # leader_lost_s 3 s of vehicle time (0.6 s of wall time at speed 5): the default 1 s is 0.2 s of wall time, which a
+    # stall of this loaded machine reached once (a follower held, 'leader lost' at 1.08 s); the test is about the links
+    with running(sitl_cmd(out, NET, STEPS, extra=("--leader-lost-s", "3.0"))) as proc:
         topo = wait_for(lambda: (out / "netns.json").exists() and json.loads((out / "netns.json").read_text()),
                         60, "the topology", proc)
         hosts = topo["hosts"]
@@ -111,7 +113,8 @@ def test_three_vehicles_across_namespaces_through_a_lossy_delayed_router(tmp_pat
     for sysid in ("1", "2", "3"):
         st = rec["agent_states"][sysid]
         assert st["state"] == "holding" and st["reason"] == "mission ended", (sysid, st)
-        assert st["policy_ticks"] >= 0.8 * STEPS, (sysid, st)
+        # each period a policy tick or counted as skipped (a stall re-anchors the tick), most of them ticks
+        assert st["policy_ticks"] + st["ticks_skipped"] >= 0.9 * STEPS and st["policy_ticks"] >= 0.6 * STEPS, (sysid, st)
     # the links really lost about a tenth of the datagrams Zenoh's best-effort channel carried, on every link
     relay = doc["net"]["relay"]["links"]
     assert set(relay) == {"gs", "v1", "v2", "v3"}

@@ -59,6 +59,8 @@ def test_a_stop_midway_checkpoints_and_the_same_command_resumes_to_the_budget(tm
     assert pid_file.read_text().split() == [str(first.pid)]
     child = int(re.search(r"maddpg seed1: started \(pid (\d+), nice \+3\)", "".join(lines)).group(1))
     assert os.getpriority(os.PRIO_PROCESS, child) == os.getpriority(os.PRIO_PROCESS, first.pid) + 3
+    environ = Path(f"/proc/{child}/environ").read_bytes().split(b"\0")
+    assert b"OMP_NUM_THREADS=1" in environ and b"MKL_NUM_THREADS=1" in environ  # one thread unless --threads
     second_queue = subprocess.run([sys.executable, str(SCRIPT), "--methods", "maddpg", "--seeds", "1",
                                    "--runs", str(tmp_path / "runs"), "--smoke"], cwd=ROOT, capture_output=True, text=True)
     assert second_queue.returncode == 2, second_queue.stdout + second_queue.stderr
@@ -71,19 +73,23 @@ def test_a_stop_midway_checkpoints_and_the_same_command_resumes_to_the_budget(tm
     assert not pid_file.exists()  # removed on the way out, so the next start is not refused
     run = tmp_path / "runs" / "maddpg" / "seed1"
     assert (run / "checkpoint.pt").exists() and not (tmp_path / "sealed" / "maddpg" / "seed1").exists()
-    second = _queue(tmp_path, "--smoke", "--max-updates", budget)
+    assert json.loads((run / "config.json").read_text())["run"]["threads"] == 1
+    second = _queue(tmp_path, "--smoke", "--max-updates", budget, "--threads", "2")  # the rest on two threads
     out, _ = second.communicate(timeout=600)
     assert second.returncode == 0, out
-    assert "1 to train (1 to resume)" in out and "maddpg seed1: resumed" in out, out
+    assert "1 to train (1 to resume)" in out and "maddpg seed1: resumed" in out and ", 2 threads)" in out, out
     assert _manifest_updates(tmp_path / "sealed" / "maddpg" / "seed1") == 600
     resumes = (run / "resumes.jsonl").read_text().splitlines()
     assert len(resumes) == 1 and 0 < json.loads(resumes[0])["updates"] < 600
+    assert "run.threads=2" in json.loads(resumes[0])["set"]  # the run's own record says how it was resumed
 
 
 def test_unknown_method_and_bad_seeds_are_one_line_errors(tmp_path):
     for args, expected in ((["--methods", "ppo"], "'ppo' is not a learned method"),
                            (["--seeds", "one"], "--seeds 'one': expected comma-separated integers"),
-                           (["--nice", "20"], "--nice 20: expected 0 to 19")):
+                           (["--nice", "20"], "--nice 20: expected 0 to 19"),
+                           (["--threads", "0"], "--threads 0: expected 1 to"),
+                           (["--threads", "4096"], "--threads 4096: expected 1 to")):
         res = subprocess.run([sys.executable, str(SCRIPT), *args, "--runs", str(tmp_path)], cwd=ROOT,
                              capture_output=True, text=True, env=dict(os.environ))
         assert res.returncode == 2 and expected in res.stderr and "Traceback" not in res.stderr, res.stderr
