@@ -173,9 +173,11 @@ def test_rtl_returns_home_lands_and_disarms(make, flavour, airframe):
     take_off(c, flavour, emu)
     home = emu.sessions[0].vehicle.home
     enter_setpoint_mode(c, flavour, mask=VEL_YAWRATE, vn=12.0, ve=5.0)
-    c.stream(0.3, mask=VEL_YAWRATE, vn=12.0, ve=5.0)
-    away = emu.vehicle_state(0)
-    assert math.hypot(away["x"] - home[0], away["y"] - home[1]) > 30.0
+    # at least 30 m out, in emulated time (a stall of a slow machine would leave a fixed wall window short of it)
+    def away_m() -> float:
+        s = emu.vehicle_state(0)
+        return math.hypot(s["x"] - home[0], s["y"] - home[1])
+    assert c.stream_until(lambda: away_m() > 30.0, 30.0, mask=VEL_YAWRATE, vn=12.0, ve=5.0), away_m()
     if flavour == "px4":
         assert c.command(20) == 0  # MAV_CMD_NAV_RETURN_TO_LAUNCH
     else:
