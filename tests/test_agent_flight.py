@@ -223,17 +223,20 @@ async def test_follower_holds_when_its_leader_stops_publishing(swarm_factory):
     leader, follower = s.agents
     assert follower.state == State.FLYING, follower.reason  # a hold before the cut would be a different failure
     leader.bus.close()  # the leader's bus dies; its vehicle flies on
-    quiet_from_ms = follower.link.state.t_ms
+    quiet_from_ms, skipped0 = follower.link.state.t_ms, follower.ticks_skipped
     await s.wait(lambda: follower.state == State.HOLDING, 10, "the follower to hold")
     assert follower.reason.startswith("leader lost"), follower.reason
     # the follower's own account, in its vehicle clock: how old it judged its leader's freshest sample when it held
     # (lateness included), and so when it held; the test's polling notices the hold later, on a busy machine by
     # hundreds of emulated milliseconds, so the time it reads is no measure
     judged_s = float(re.search(r"no sample for ([0-9.]+) s", follower.reason).group(1))
-    assert 3.0 <= judged_s <= 3.6, follower.reason  # held at leader_lost_s of vehicle time, plus a tick or two
+    # held at leader_lost_s of vehicle time plus a tick or two, and a period for each one a stall made it skip (it
+    # judges on its ticks)
+    late_s = 0.6 + 0.1 * (follower.ticks_skipped - skipped0)
+    assert 3.0 <= judged_s <= 3.0 + late_s, (follower.reason, follower.ticks_skipped - skipped0)
     last = follower.bus.teammates[leader.cfg.uav_id]
     held_at_ms = last.arrived_ms + judged_s * 1000.0 - last.late_ms
-    assert held_at_ms - quiet_from_ms <= 3600, (held_at_ms, quiet_from_ms)  # within that of the cut, not long after
+    assert held_at_ms - quiet_from_ms <= 3000 + 1000 * late_s, (held_at_ms, quiet_from_ms)  # soon after the cut
     await s.wait(lambda: s.emu.vehicle_state(1)["mode"] == "HOLD", 15, "the follower's vehicle in HOLD")
     assert leader.state == State.FLYING  # only the follower reacts
 
