@@ -35,6 +35,15 @@ class Swarm:
         self.emu = Emulator(world=world, vehicles=vehicles, flavour=flavour, bind_base=0, send_base=None, speed=SPEED,
                             telemetry_hz=20.0, seed=11).start()
         self.info = self.emu.ready_info
+        # the flight controller's setpoint-stream timeout (COM_OF_LOSS_T / GUID_TIMEOUT, 1 s of wall time by default)
+        # at 5 s: these tests are about the agents, and a stall of this one process (agents, emulator and Zenoh) of
+        # about a second would otherwise switch a vehicle out of its setpoint mode; the agents' own holds are
+        # explicit mode requests, which this does not touch
+        for session in self.emu.sessions:
+            for name in ("COM_OF_LOSS_T", "GUID_TIMEOUT"):
+                if (found := session.vehicle.params.lookup(name, -1)) is not None:
+                    found[1].value = 5.0
+            assert session.vehicle.stream_timeout == 5.0
         hub = f"tcp/127.0.0.1:{free_tcp_port()}"
         self._keys = tempfile.TemporaryDirectory(prefix="swarm-test-keys-")
         keys = self._keys.name if signed else None
