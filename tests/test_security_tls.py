@@ -135,11 +135,15 @@ def test_acl_lets_a_vehicle_put_only_on_its_own_keys_and_plain_tcp_gets_nothing(
         wait_for(lambda: (uav.publish_status({"id": 1, "state": "ready"}) or 1 in gs.status), 15, "uav 1's status")
         wait_for(lambda: (gs.publish(Mission(1, "active", (1.0, 2.0))) or missions), 15, "the mission to uav 1")
         signed_by_2 = BusAuth.from_key_dir(keys, 2).signer
+        probe = "swarm/acl/uav/1/probe"  # the rogue session's own key: the positive control
         for _ in range(20):
             data = signed_by_2.seal(status_key("acl", 2), b'{"v":1,"id":2,"state":"ready"}')
             rogue.put(status_key("acl", 2), data)  # vehicle 1's certificate, vehicle 2's key expression
+            rogue.put(probe, b"probe")  # allowed: what it sends on its own keys is routed
             plain.put(status_key("acl", 2), data)  # no certificate at all
             time.sleep(0.02)
+        # the rogue session's traffic reached the hub (so a refusal below is the ACL's, not a session never routed)
+        wait_for(lambda: probe in heard, 15, "the rogue session's put on its own key")
         time.sleep(0.5)
         assert 2 not in gs.status and status_key("acl", 2) not in heard, heard
         assert gs.counters()["dropped"] == {}  # refused by the access-control list, never delivered at all
