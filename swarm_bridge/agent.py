@@ -410,9 +410,12 @@ class Agent:
             return
         # keep the phase; after a gap (a lost message, a stalled loop) re-anchor instead of bursting, and count the
         # periods the gap swallowed, so that a starved agent says how many ticks it did not fly
-        if nxt is not None and t >= nxt + self.period_ms:
-            self.ticks_skipped += int((t - nxt + 1.0) // self.period_ms)
-        self._next_tick_ms = t + self.period_ms if nxt is None or t >= nxt + self.period_ms else nxt + self.period_ms
+        if nxt is None or t >= nxt + self.period_ms:
+            if nxt is not None:
+                self.ticks_skipped += int((t - nxt + 1.0) // self.period_ms)
+            self._next_tick_ms = t + self.period_ms
+        else:
+            self._next_tick_ms = nxt + self.period_ms
         self._tick(arrived)
 
     def _leader_sample(self, now_ms):

@@ -119,3 +119,9 @@ def wait_clean(run_id: int, seen_pids: set[int], timeout_s: float = 15.0) -> dic
 
 def summary(out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
+
+
+def flew_the_mission(st: dict, length: int) -> bool:
+    """Every control period of the episode was a policy tick or one the agent counted as skipped (a stall of this
+    loaded machine re-anchors the tick), and most were policy ticks."""
+    return st["policy_ticks"] + st["ticks_skipped"] >= 0.9 * length and st["policy_ticks"] >= 0.6 * length

@@ -10,7 +10,7 @@ reconnect on their own."""
 from __future__ import annotations
 
 
-from netns_util import needs_netns, running, sitl_cmd, summary, wait_clean, wait_end, wait_for
+from netns_util import flew_the_mission, needs_netns, running, sitl_cmd, summary, wait_clean, wait_end, wait_for
 
 LINK = "[net.link]\nloss = 0.05\ndelay_ms = 20.0\n"
 
@@ -38,12 +38,6 @@ def fly(tmp_path, fault: str, steps: int, extra: tuple[str, ...] = ()) -> tuple[
 def state(rec: dict, sysid: int) -> tuple[str, str]:
     st = rec["agent_states"][str(sysid)]
     return st["state"], st["reason"] or ""
-
-
-def flew_the_mission(st: dict, length: int) -> bool:
-    """Every control period of the episode was a policy tick or one the agent counted as skipped (a stall of this
-    loaded machine re-anchors the tick), and most were policy ticks."""
-    return st["policy_ticks"] + st["ticks_skipped"] >= 0.9 * length and st["policy_ticks"] >= 0.6 * length
 
 
 @needs_netns

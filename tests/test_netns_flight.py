@@ -12,7 +12,7 @@ import socket
 import subprocess
 from pathlib import Path
 
-from netns_util import descendants, needs_netns, running, sitl_cmd, summary, truth_steps, wait_clean, wait_for
+from netns_util import descendants, flew_the_mission, needs_netns, running, sitl_cmd, summary, truth_steps, wait_clean, wait_for
 
 from swarm_bridge.sitl.netns import in_netns
 
@@ -113,8 +113,7 @@ def test_three_vehicles_across_namespaces_through_a_lossy_delayed_router(tmp_pat
     for sysid in ("1", "2", "3"):
         st = rec["agent_states"][sysid]
         assert st["state"] == "holding" and st["reason"] == "mission ended", (sysid, st)
-        # each period a policy tick or counted as skipped (a stall re-anchors the tick), most of them ticks
-        assert st["policy_ticks"] + st["ticks_skipped"] >= 0.9 * STEPS and st["policy_ticks"] >= 0.6 * STEPS, (sysid, st)
+        assert flew_the_mission(st, STEPS), (sysid, st)
     # the links really lost about a tenth of the datagrams Zenoh's best-effort channel carried, on every link
     relay = doc["net"]["relay"]["links"]
     assert set(relay) == {"gs", "v1", "v2", "v3"}
