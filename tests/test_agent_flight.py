@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from sim.emulator import Emulator
+from sim.emulator.params import REAL32
 from swarm_bridge.agent import Agent, AgentConfig, State
 from swarm_bridge.auth import BusAuth
 from swarm_bridge.bus import obs_key
@@ -40,9 +41,8 @@ class Swarm:
         # about a second would otherwise switch a vehicle out of its setpoint mode; the agents' own holds are
         # explicit mode requests, which this does not touch
         for session in self.emu.sessions:
-            for name in ("COM_OF_LOSS_T", "GUID_TIMEOUT"):
-                if (found := session.vehicle.params.lookup(name, -1)) is not None:
-                    found[1].value = 5.0
+            for name in ("COM_OF_LOSS_T", "GUID_TIMEOUT"):  # the PARAM_SET path: the flavour lacking one skips it
+                session.vehicle.params.set(name, 5.0, REAL32)
             assert session.vehicle.stream_timeout == 5.0
         hub = f"tcp/127.0.0.1:{free_tcp_port()}"
         self._keys = tempfile.TemporaryDirectory(prefix="swarm-test-keys-")
