@@ -85,7 +85,7 @@ def frames_in(data: bytes) -> list[tuple[int, int]]:
     return out
 
 
-def boot_ms(data: bytes, parser) -> int | None:
+def boot_ms(data: bytes, parser: mavlink.MAVLink) -> int | None:
     try:
         msgs = parser.parse_buffer(data) or []
     except Exception:

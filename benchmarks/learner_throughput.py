@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a checkout without install
 
@@ -70,7 +70,7 @@ class PlainLeaderActor(nn.Module):
         self.attn = nn.MultiheadAttention(EMBED, HEADS, dropout=DROPOUT, batch_first=True)
         self.head = mlp(EMBED, 128, 4)
 
-    def forward(self, zl, zf, fm):
+    def forward(self, zl: Tensor, zf: Tensor, fm: Tensor) -> tuple[Tensor, Tensor]:
         e_l = self.enc_leader(leader_features(zl)).unsqueeze(1)
         e_f = self.enc_follower(follower_features(zf))
         keys = torch.cat([e_l, e_f], dim=1)
@@ -89,7 +89,7 @@ class PlainFollowerActor(nn.Module):
         self.attn = nn.MultiheadAttention(EMBED, HEADS, dropout=DROPOUT, batch_first=True)
         self.head = mlp(EMBED, 128, 4)
 
-    def forward(self, zl, zf, fm):
+    def forward(self, zl: Tensor, zf: Tensor, fm: Tensor) -> tuple[Tensor, Tensor]:
         mus, log_stds = [], []
         e_lead = self.enc_leader(leader_features(zl)).unsqueeze(1)
         keys = torch.cat([e_lead, self.enc_other(follower_features(zf))], dim=1)
@@ -116,7 +116,7 @@ class PlainCritic(nn.Module):
         self.head_leader = mlp(EMBED + 2, 128, 1)
         self.head_follower = mlp(EMBED + 2, 128, 1)
 
-    def forward(self, zl, zf, fm, al, af):
+    def forward(self, zl: Tensor, zf: Tensor, fm: Tensor, al: Tensor, af: Tensor) -> tuple[Tensor, Tensor]:
         e_l = self.enc_leader(torch.cat([leader_features(zl), al], -1)).unsqueeze(1)
         e_f = self.enc_follower(torch.cat([follower_features(zf), af], -1))
         ents = torch.cat([e_l, e_f], dim=1)
@@ -148,7 +148,7 @@ class PlainEagerSAC:
         self.opt_critic = torch.optim.Adam(self.critic_params, lr=cfg.lr_critic)
         self.opt_alpha = torch.optim.Adam([self.log_alpha], lr=cfg.lr_alpha)
 
-    def update(self, b):
+    def update(self, b: dict[str, Tensor]) -> dict[str, float]:
         c = self.cfg
         fm = b["fm"]
         fmf = fm.float()
@@ -286,7 +286,7 @@ class LeanAttention(nn.Module):
         self.rel = nn.Linear(RELATIVE_DIM, 2 * EMBED)
         self.o = nn.Linear(EMBED, EMBED)
 
-    def forward(self, query, ents, valid, rel):
+    def forward(self, query: Tensor, ents: Tensor, valid: Tensor, rel: Tensor) -> Tensor:
         """query (B, Nq, E), ents (B, Nk, E), valid (B, Nq, Nk) bool, rel (B, Nq, Nk, R) -> (B, Nq, E)."""
         b, nq, nk = rel.shape[:3]
         d = EMBED // HEADS
@@ -312,7 +312,7 @@ class LeanLeaderActor(nn.Module):
         self.attn = LeanAttention()
         self.head = mlp(EMBED, 128, 4)
 
-    def forward(self, zl, zf, fm):
+    def forward(self, zl: Tensor, zf: Tensor, fm: Tensor) -> tuple[Tensor, Tensor]:
         e_l = self.enc_leader(leader_features(zl)).unsqueeze(1)
         ents = torch.cat([e_l, self.enc_follower(follower_features(zf))], dim=1)
         valid = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1)
@@ -330,7 +330,7 @@ class LeanFollowerActor(nn.Module):
         self.attn = LeanAttention()
         self.head = mlp(EMBED, 128, 4)
 
-    def forward(self, zl, zf, fm):
+    def forward(self, zl: Tensor, zf: Tensor, fm: Tensor) -> tuple[Tensor, Tensor]:
         f = follower_features(zf)
         ents = torch.cat([self.enc_leader(leader_features(zl)).unsqueeze(1), self.enc_other(f)], dim=1)
         valid = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1) | _self_token(zf.shape[1])
@@ -355,19 +355,19 @@ class LeanQ(nn.Module):
         e_l = self.enc_leader(torch.cat([leader_features(zl), al], -1)).unsqueeze(1)
         return e_l, torch.cat([e_l, self.enc_follower(torch.cat([follower_features(zf), af], -1))], dim=1)
 
-    def q_leader(self, zl, zf, fm, al, af):
+    def q_leader(self, zl: Tensor, zf: Tensor, fm: Tensor, al: Tensor, af: Tensor) -> Tensor:
         e_l, ents = self._embed(zl, zf, al, af)
         valid = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1)
         rel = relative_features(zl.unsqueeze(1), torch.cat([zl.unsqueeze(1), zf], dim=1))
         return self.head_leader(torch.cat([self.attn_leader(e_l, ents, valid, rel)[:, 0], al], -1))[:, 0]
 
-    def q_follower(self, zl, zf, fm, al, af):
+    def q_follower(self, zl: Tensor, zf: Tensor, fm: Tensor, al: Tensor, af: Tensor) -> Tensor:
         _, ents = self._embed(zl, zf, al, af)
         valid = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1) | _self_token(zf.shape[1])
         rel = relative_features(zf, torch.cat([zl.unsqueeze(1), zf], dim=1))
         return self.head_follower(torch.cat([self.attn_follower(ents[:, 1:], ents, valid, rel), af], -1))[..., 0]
 
-    def forward(self, zl, zf, fm, al, af):
+    def forward(self, zl: Tensor, zf: Tensor, fm: Tensor, al: Tensor, af: Tensor) -> tuple[Tensor, Tensor]:
         """Both branches on one embedding: Q_L (B,), Q_F (B, F)."""
         e_l, ents = self._embed(zl, zf, al, af)
         ok = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1)
@@ -399,7 +399,7 @@ class LeanEagerSAC:
     def modules(self) -> list[nn.Module]:
         return [self.leader, self.follower, self.q1, self.q2, self.t1, self.t2]
 
-    def update(self, b):
+    def update(self, b: dict[str, Tensor]) -> dict[str, float]:
         c = self.cfg
         fm, fmf = b["fm"], b["fm"].float()
         n_valid = fmf.sum().clamp(min=1.0)
@@ -480,7 +480,7 @@ class LeanEagerSAC:
         return out
 
     @staticmethod
-    def _twin_params(critic) -> list[torch.Tensor]:
+    def _twin_params(critic) -> list[Tensor]:
         out = []
         for name in ("enc_leader", "enc_follower", "head_leader", "head_follower"):
             for layer in getattr(critic, name).layers:
@@ -491,7 +491,7 @@ class LeanEagerSAC:
                 out += [layer.weight, layer.bias]
         return out
 
-    def grads_in_our_layout(self) -> dict[str, torch.Tensor]:
+    def grads_in_our_layout(self) -> dict[str, Tensor]:
         """The gradients the last update left, named as ours names its parameters."""
         out = {f"leader.{n}": p.grad for n, p in self.leader.named_parameters()}
         out.update({f"follower.{n}": p.grad for n, p in self.follower.named_parameters()})
@@ -524,7 +524,7 @@ def check_lean_equivalence(ours: ACMASAC, b: dict, dtype: torch.dtype = torch.fl
     torch.manual_seed(seed)
     m_lean = lean.update(b)
 
-    def rel(x: torch.Tensor, y: torch.Tensor) -> float:
+    def rel(x: Tensor, y: Tensor) -> float:
         return float((x.double() - y.double()).abs().max() / y.double().abs().max().clamp(min=1e-30))
 
     out = {k: abs(m_ours[k] - m_lean[k]) / max(abs(m_lean[k]), 1e-30) for k in m_lean}

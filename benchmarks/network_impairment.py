@@ -61,7 +61,7 @@ def failsafes(records: list[dict]) -> dict:
     return out
 
 
-def sitl_condition(a, loss: float, delay: float, out: Path, done_before: int, total: int, t0: float) -> dict:
+def sitl_condition(a: argparse.Namespace, loss: float, delay: float, out: Path, done_before: int, total: int, t0: float) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
         f.write(f"[net]\nseed = {a.seed}\n[net.link]\nloss = {loss!r}\ndelay_ms = {delay!r}\n")
@@ -98,7 +98,7 @@ def emulator_slips(out: Path) -> list[float]:
     return slips
 
 
-def read_condition(a, loss: float, delay: float, out: Path, rc: int | None, wall_s: float | None) -> dict:
+def read_condition(a: argparse.Namespace, loss: float, delay: float, out: Path, rc: int | None, wall_s: float | None) -> dict:
     """One condition's entry, from the summary.json its swarm-sitl run wrote."""
     doc = json.loads((out / "summary.json").read_text()) if (out / "summary.json").exists() else {}
     records = doc.get("records", [])

@@ -128,7 +128,8 @@ def timing_note(t: dict | None) -> str:
             f"{t['episodes_agents_late']}, unmeasured {t['episodes_unmeasured']} episodes)")
 
 
-def fmt(x, spec: str) -> str:
+def fmt(x: float | None, spec: str) -> str:
+    """A figure in `spec`'s format, or '-' where the run has none."""
     return "-" if x is None else format(x, spec)
 
 

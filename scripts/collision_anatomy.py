@@ -24,13 +24,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # runnable from a checkout without install
 
-from policies.evaluate import load_policy  # noqa: E402
+from policies.evaluate import SwarmPolicy, load_policy  # noqa: E402
 from sim.config_schema import one_line  # noqa: E402
 from sim.contract import unscale_action  # noqa: E402
 from sim.env import BatchedSwarmEnv  # noqa: E402
 from sim.events import OUTCOME_NAMES, VEHICLE_COLLISION, closest_approach, vehicle_pairs  # noqa: E402
 from sim.seeds import eval_slot_seeds  # noqa: E402
-from swarm_bridge.safety import add_filter_flags, filter_from_flags, filter_world  # noqa: E402
+from swarm_bridge.safety import SafetyParams, add_filter_flags, filter_from_flags, filter_world  # noqa: E402
 
 PROBE_STEPS = (10, 30, 60, 100, 200, 300)
 
@@ -40,7 +40,7 @@ def _positions(env: BatchedSwarmEnv) -> np.ndarray:
     return np.concatenate([env.leader[:, None], env.followers], axis=1)
 
 
-def anatomy(policy, world: str, episodes: int, seed: int, safety=None) -> dict:
+def anatomy(policy: SwarmPolicy, world: str, episodes: int, seed: int, safety: SafetyParams | None = None) -> dict:
     """Fly the episodes and return the figures the module docstring lists."""
     env = BatchedSwarmEnv(world, episodes, autoreset=False, observation_profile=policy.profile)
     obs = env.reset(seeds=eval_slot_seeds(seed, episodes))

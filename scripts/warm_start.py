@@ -69,7 +69,7 @@ def load_actor(module: torch.nn.Module, graph: Path, role: str) -> None:
         raise SystemExit(f"{graph}: no weights for {missing}")
 
 
-def check_against_graphs(learner, policy_dir: Path, profile: str, samples: int = 64) -> float:
+def check_against_graphs(learner: torch.nn.Module, policy_dir: Path, profile: str, samples: int = 64) -> float:
     """Largest |torch - onnx| action difference on random plausible observations."""
     from policies.export import FollowerPolicyGraph, LeaderPolicyGraph
 
