@@ -151,7 +151,7 @@ def scorer_digest() -> str:
 
 def _cache_key(record: dict, world: str, episodes: int, seed: int) -> dict:
     """What an evaluation's result depends on, by content rather than by file times, so that a cache committed
-    beside the results (results/compare/partial/evals) is reused on a fresh clone: the policy's bytes (every file of
+    beside the results (results/compare/table/evals) is reused on a fresh clone: the policy's bytes (every file of
     a sealed policy folder, or the checkpoint), the world file's, the scoring code's (scorer_digest), the episodes
     and the evaluation seed."""
     from sim.worlds import world_path

@@ -46,14 +46,14 @@ def test_the_readme_helpers_find_tables_and_sections():
 
 
 def test_the_readme_comparison_tables_are_the_compare_files_tables():
-    readme = _section((ROOT / "README.md").read_text(), "### The method comparison, so far")
+    readme = _section((ROOT / "README.md").read_text(), "### The method comparison")
     shown = _tables(readme)
-    written = "\n".join(line.rstrip() for line in (ROOT / "results/compare/partial/compare.md").read_text().splitlines())
+    written = "\n".join(line.rstrip() for line in (ROOT / "results/compare/table/compare.md").read_text().splitlines())
     assert len(shown) >= 2, "the README's comparison section shows no tables"
     written_lines = set(written.splitlines())
     for table in shown:
         missing = [line for line in table if line not in written_lines]
-        assert "\n".join(table) in written, (f"README table {table[0]!r} is not in results/compare/partial/compare.md as it is; "
+        assert "\n".join(table) in written, (f"README table {table[0]!r} is not in results/compare/table/compare.md as it is; "
                                              f"first row not there: {missing[:1]}")
 
 
