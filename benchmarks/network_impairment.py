@@ -3,7 +3,7 @@
 
     sudo .venv/bin/python benchmarks/network_impairment.py --policy policies/pretrained/acmasac --episodes 20 \
         [--losses 0 0.1 0.2 0.3 0.5] [--delays 0 50 200] [--speed 5] [--out runs/network_impairment] \
-        [--json policies/pretrained/acmasac/network_impairment.json] [--png ...png] [--fresh]
+        [--json policies/pretrained/acmasac/network_impairment.json] [--png ...png] [--md ...md] [--fresh]
 
 Per condition (loss, one-way delay on every inter-host link; `[net.link]` of the launcher's config), one
 `swarm-sitl --hosts netns` run of N episodes: SR, FKR, minimum separation, and the agents' failsafes (followers that
@@ -14,8 +14,9 @@ vehicle-to-vehicle sample through the router, 1 - (1 - p)^2, each with `--drop-m
 for that step) and `hold` (its last value is used, as the agents do within stale_s).
 
 Resumable: the JSON is rewritten after every condition, and a condition already there with the same episode count,
-seed and speed is not flown again (`--fresh` flies everything). Progress lines give the rate and the ETA. The last
-line is one JSON object of the figures."""
+seed and speed is not flown again (`--fresh` flies everything). Progress lines give the rate and the ETA. The
+markdown table (`--md`, beside the JSON) is the one the README shows, rendered from the JSON by `markdown_table`
+(`--render` writes it and the PNG from the JSON alone). The last line is one JSON object of the figures."""
 
 from __future__ import annotations
 
@@ -124,6 +125,39 @@ def read_condition(a: argparse.Namespace, loss: float, delay: float, out: Path, 
             "seed": a.seed, "speed": a.speed, "out": str(out)}
 
 
+TABLE_HEADER = ("| loss per link | one-way delay | SITL SR | SITL FKR | vehicle collisions | closest approach | "
+                "followers held (leader lost) | teammate-ticks masked | CPU-starved episodes | sim SR at p, mask / hold | "
+                "sim SR at 1-(1-p)^2, mask / hold |")
+
+
+def markdown_table(doc: dict) -> str:
+    """The conditions as the README shows them, one row per condition (delay, then loss, ascending).
+
+    An episode that never started is counted beside the SR (which is over the episodes flown); teammate-ticks
+    masked are the share of the follower ticks' teammate slots (5 per tick) masked as stale."""
+    sim = {s["link_loss"]: s for s in doc.get("sim", [])}
+    lines = [TABLE_HEADER, "|" + "---|" * TABLE_HEADER.count(" | ") + "---|"]
+
+    def fmt(x: float | None, spec: str) -> str:
+        return "n/a" if x is None else format(x, spec)
+
+    for c in sorted(doc["conditions"], key=lambda c: (c["delay_ms"], c["loss"])):
+        n, errors = c["episodes"], len(c.get("errors") or [])
+        sr = fmt(c["sr"], ".2f") + (f" ({errors} never started)" if errors else "")
+        collisions = (c.get("collisions_by_cause") or {}).get("vehicle_collision", 0)
+        f = c["failsafes"]
+        masked = f["masked_teammate_ticks"] / (f["policy_ticks"] * 5) if f["policy_ticks"] else None
+        closest = c["min_separation"]["min"]  # None when no episode was flown
+        s = sim.get(c["loss"])
+        sim_p = f"{s['mask']['sr']:.2f} / {s['hold']['sr']:.2f}" if s else "n/a"
+        sim_e2e = f"{s['e2e_mask']['sr']:.2f} / {s['e2e_hold']['sr']:.2f}" if s else "n/a"
+        lines.append(f"| {c['loss'] * 100:.0f}% | {c['delay_ms']:.0f} ms | {sr} | {fmt(c['fkr'], '.3f')} | "
+                     f"{collisions} / {n} | {'n/a' if closest is None else f'{closest:.1f} m'} | {f['leader_lost']} | "
+                     f"{'n/a' if masked is None else f'{masked * 100:.1f}%'} | {c['cpu_starved_episodes']} / {n + errors} | "
+                     f"{sim_p} | {sim_e2e} |")
+    return "\n".join(lines) + "\n"
+
+
 def plot(doc: dict, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -167,15 +201,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="runs/network_impairment")
     p.add_argument("--json", default=None, help="default: POLICY/network_impairment.json")
     p.add_argument("--png", default=None, help="default: POLICY/network_impairment.png")
+    p.add_argument("--md", default=None, help="the README's table; default: POLICY/network_impairment.md")
     p.add_argument("--fresh", action="store_true", help="fly every condition again")
     p.add_argument("--redo", nargs="+", default=[], metavar="LOSS:DELAY",
                    help="fly these conditions again (e.g. 0.2:50), keeping the others")
     p.add_argument("--sim-only", action="store_true", help="only (re)compute the simulator's side and the PNG")
     p.add_argument("--reread", action="store_true",
                    help="rebuild the measured conditions' entries from their runs' summary.json under --out, fly nothing")
+    p.add_argument("--render", action="store_true", help="only write the markdown table and the PNG from the JSON")
     a = p.parse_args(argv)
     jpath = Path(a.json or Path(a.policy) / "network_impairment.json")
     ppath = Path(a.png or Path(a.policy) / "network_impairment.png")
+    mpath = Path(a.md or Path(a.policy) / "network_impairment.md")
+    if a.render:
+        if not jpath.exists():
+            print(f"error: --render: {jpath} does not exist (fly the conditions first)", file=sys.stderr)
+            return 2
+        doc = json.loads(jpath.read_text())
+        mpath.write_text(markdown_table(doc))
+        plot(doc, ppath)
+        print(markdown_table(doc), end="", flush=True)
+        return 0
     doc = json.loads(jpath.read_text()) if jpath.exists() and not a.fresh else {}
     doc.update({"world": WORLD, "policy": a.policy, "episodes": a.episodes, "seed": a.seed, "speed": a.speed,
                 "topology": "one Zenoh router per swarm in its own namespace; agents and the ground station as "
@@ -236,14 +282,8 @@ def main(argv: list[str] | None = None) -> int:
         plot(doc, ppath)
     except ImportError as exc:
         print(f"no PNG: {exc}", flush=True)
-    print("| loss | delay ms | SITL SR | SITL FKR | min sep m | leader lost | masked teammate ticks | sim SR (p, mask) |")
-    print("|---|---|---|---|---|---|---|---|")
-    simrow = {s["link_loss"]: s for s in doc["sim"]}
-    for c in conds:
-        s = simrow.get(c["loss"])
-        print(f"| {c['loss']:g} | {c['delay_ms']:g} | {c['sr']} | {c['fkr']} | {c['min_separation']['min']} | "
-              f"{c['failsafes']['leader_lost']} | {c['failsafes']['masked_teammate_ticks']} | "
-              f"{s['mask']['sr'] if s else None} |")
+    mpath.write_text(markdown_table(doc))
+    print(markdown_table(doc), end="", flush=True)
     line = {"world": WORLD, "episodes": a.episodes, "complete": doc["complete"],
             "conditions": [{"loss": c["loss"], "delay_ms": c["delay_ms"], "sr": c["sr"], "fkr": c["fkr"]} for c in conds],
             "sim_mask_sr": {str(s["link_loss"]): s["mask"]["sr"] for s in doc["sim"]}}

@@ -1,12 +1,17 @@
-"""The README's result tables are the result files' tables: what it shows of the method comparison and of the
-recipe's seeds is what `benchmarks/compare.py` and `scripts/recipe_seeds.py` wrote, cell for cell, so that a
-table copied by hand cannot drift from the run it reports."""
+"""The README's result tables are the result files' tables: what it shows of the method comparison, of the
+recipe's seeds and of the swarm across impaired links is what `benchmarks/compare.py`, `scripts/recipe_seeds.py`
+and `benchmarks/network_impairment.py` wrote, cell for cell, so that a table copied by hand cannot drift from the
+run it reports."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
+from script_util import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
+NETWORK = ROOT / "policies/pretrained/acmasac"
 
 
 def _section(text: str, heading: str) -> str:
@@ -74,3 +79,36 @@ def test_the_readme_recipe_table_is_the_recipe_file_row_for_row():
             value = row[readme_name].removesuffix(" min") if readme_name == "wall" else row[readme_name]
             expected = by_run[row["run"]][file_name]
             assert value == expected, f"run {row['run']}, {readme_name}: README {row[readme_name]!r}, file {expected!r}"
+
+
+def test_the_network_table_file_is_rendered_from_the_network_json():
+    bench = load_script("benchmarks/network_impairment.py")
+    doc = json.loads((NETWORK / "network_impairment.json").read_text())
+    rendered = bench.markdown_table(doc)
+    assert (NETWORK / "network_impairment.md").read_text() == rendered, (
+        "network_impairment.md is not what the JSON renders to: run benchmarks/network_impairment.py --render")
+    rows = _rows(_tables(rendered)[0])[1]
+    assert len(rows) == len(doc["conditions"])
+    # one cell recomputed here from the JSON, so that the renderer cannot agree with itself by accident
+    headline = next(c for c in doc["conditions"] if c["loss"] == 0.2 and c["delay_ms"] == 50.0)
+    row = next(r for r in rows if r["loss per link"] == "20%" and r["one-way delay"] == "50 ms")
+    assert row["SITL FKR"] == f"{headline['fkr']:.3f}"
+    assert row["vehicle collisions"] == f"{headline['collisions_by_cause'].get('vehicle_collision', 0)} / {headline['episodes']}"
+
+
+def test_the_network_renderer_marks_episodes_that_never_started_and_missing_figures():
+    bench = load_script("benchmarks/network_impairment.py")
+    cond = {"loss": 0.5, "delay_ms": 200.0, "episodes": 2, "errors": [{"episode": 1}], "sr": 0.5, "fkr": None,
+            "collisions_by_cause": {}, "min_separation": {"min": None},
+            "failsafes": {"leader_lost": 3, "masked_teammate_ticks": 0, "policy_ticks": 0}, "cpu_starved_episodes": 0}
+    (row,) = _rows(_tables(bench.markdown_table({"conditions": [cond], "sim": []}))[0])[1]
+    assert row["SITL SR"] == "0.50 (1 never started)"
+    assert row["SITL FKR"] == "n/a" and row["closest approach"] == "n/a" and row["teammate-ticks masked"] == "n/a"
+    assert row["CPU-starved episodes"] == "0 / 3" and row["sim SR at p, mask / hold"] == "n/a"
+
+
+def test_the_readme_network_table_is_the_network_file_as_it_is():
+    readme = _tables(_section((ROOT / "README.md").read_text(), "### A swarm across hosts (lossy, delayed links)"))
+    written = _tables((NETWORK / "network_impairment.md").read_text())
+    assert len(readme) == 1 and len(written) == 1
+    assert readme[0] == written[0], "the README's network table is not policies/pretrained/acmasac/network_impairment.md"
