@@ -209,10 +209,17 @@ class TwinLinear(nn.Module):
         shape = x.shape
         if self.fp32 and torch.is_autocast_enabled("cpu"):
             with torch.autocast("cpu", enabled=False):
-                y = torch.baddbmm(self.bias, x.float().reshape(2, -1, shape[-1]), self.weight)
+                y = self._affine(x.float().reshape(2, -1, shape[-1]))
         else:
-            y = torch.baddbmm(self.bias, x.reshape(2, -1, shape[-1]), self.weight)
+            y = self._affine(x.reshape(2, -1, shape[-1]))
         return y.reshape(*shape[:-1], self.weight.shape[-1])
+
+    def _affine(self, x: torch.Tensor) -> torch.Tensor:
+        if self.weight.shape[-1] == 1:
+            # One output (the Q values): multiply and sum, forward and backward about 2.5x faster on this CPU than
+            # the batched matrix-vector product, which runs at 1 to 2 GFLOP/s
+            return (x * self.weight.transpose(1, 2)).sum(-1, keepdim=True) + self.bias
+        return torch.baddbmm(self.bias, x, self.weight)
 
 
 class TwinMLP(nn.Module):

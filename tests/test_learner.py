@@ -455,3 +455,18 @@ def test_update_equals_the_lean_baseline():
     ours = ACMASAC(SACConfig(profile="paper", batch_size=32))
     assert max(bench.check_lean_equivalence(ours, b, torch.float64).values()) < 1e-6
     assert max(bench.check_lean_equivalence(ours, b, torch.float32).values()) < 1e-4
+
+
+def test_the_batch_noise_check_measures_rounding_and_refuses_a_different_update():
+    """The benchmark's bf16 criterion, check_against_batch_noise: ours in fp32 is lean's update (score ~0), and an
+    update that is not lean's (a behaviour-cloning term lean does not have) is refused, far past the tolerance."""
+    bench = load_script("benchmarks/learner_throughput.py")
+    torch.manual_seed(0)
+    rep = bench.filled_replay(64)
+    gen = torch.Generator().manual_seed(2)
+    b, other = rep.sample(4, 32, 4, generator=gen), rep.sample(4, 32, 4, generator=gen)
+    same = bench.check_against_batch_noise(ACMASAC(SACConfig(profile="paper", batch_size=32)), b, other)
+    assert same["worst_score"] < 1e-3 and same["largest_error"] < 1e-4 and same["tensors_past_relative"] == 0
+    different = bench.check_against_batch_noise(ACMASAC(SACConfig(profile="paper", batch_size=32, bc_coef=0.1)), b, other)
+    assert different["worst_score"] > 4
+    assert different["worst"].startswith(("leader.", "follower.", "loss_pi"))  # the actor step is where BC enters
