@@ -23,9 +23,10 @@ same number of torch threads (default 1). Variants:
 Before timing, the lean baseline and ours run one update from the same weights on the same batch
 with the same noise (dropout off) and must agree on every loss and every parameter's gradient: in
 float64 (the algebra) and float32, to 1e-6 and 1e-4 (max-abs relative, per tensor). Ours in bf16 runs
-the same code rounded, and is held to what rounding may cost: every loss and gradient tensor (each twin's
-apart) within 5% of lean's fp32 one, or within half of what lean's own moves when another batch is drawn
-(`check_against_batch_noise`; its docstring says why both). The
+the same code rounded, and is held to what rounding costs the lean update itself: on each of three batches,
+every loss and gradient tensor (each twin's apart) within 2x the error of lean run in bf16, plus 0.01, both
+against lean in fp32 (`check_bf16_rounding`); if it fails, bf16 is not timed. The lean update in bf16 is timed
+too, as context (what precision gives, apart from the implementation). The
 plain baseline is loaded with our weights and checked to compute the same actions and Q values
 (eval mode, pair geometry off). The variants are timed in interleaved rounds, the order rotated,
 so that a change of background load hits all of them alike; rates are given per wall-clock second
@@ -56,6 +57,10 @@ from policies.networks import squashed_sample  # noqa: E402
 from policies.replay import StageReplay  # noqa: E402
 
 PROFILE, OBS_DIM, MAX_F, EMBED, HEADS, DROPOUT = "paper", 7, 5, 128, 4, 0.1
+# ours in bf16: every loss and gradient tensor within BF16_FACTOR x the error bf16 gives the lean update, + BF16_FLOOR
+# (relative, norms; check_bf16_rounding). Set before the first measurement with it, not fitted to one.
+BF16_FACTOR, BF16_FLOOR = 2.0, 0.01
+BF16_CHECK_BATCHES = 3  # the bf16 check must hold on each of this many batches
 
 
 # ---------------------------------------------------------------------------------------------
@@ -342,6 +347,16 @@ class LeanFollowerActor(nn.Module):
         return out[..., :2], out[..., 2:].clamp(-20, 2)
 
 
+def q_head(head: nn.Sequential, x: Tensor) -> Tensor:
+    """A Q head (Linear, ReLU, Linear to 1); under bf16 autocast its output layer runs in float32, as ours does
+    (TwinMLP's fp32_output: TD targets need more than bf16's 8 significant bits)."""
+    h = head[1](head[0](x))
+    if torch.is_autocast_enabled("cpu"):
+        with torch.autocast("cpu", enabled=False):
+            return head[2](h.float())
+    return head[2](h)
+
+
 class LeanQ(nn.Module):
     """One Q network: Q_L from the leader branch, every Q_Fj from the follower branch."""
 
@@ -362,13 +377,13 @@ class LeanQ(nn.Module):
         e_l, ents = self._embed(zl, zf, al, af)
         valid = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1)
         rel = relative_features(zl.unsqueeze(1), torch.cat([zl.unsqueeze(1), zf], dim=1))
-        return self.head_leader(torch.cat([self.attn_leader(e_l, ents, valid, rel)[:, 0], al], -1))[:, 0]
+        return q_head(self.head_leader, torch.cat([self.attn_leader(e_l, ents, valid, rel)[:, 0], al], -1))[:, 0]
 
     def q_follower(self, zl: Tensor, zf: Tensor, fm: Tensor, al: Tensor, af: Tensor) -> Tensor:
         _, ents = self._embed(zl, zf, al, af)
         valid = torch.cat([torch.ones_like(fm[:, :1]), fm], dim=1).unsqueeze(1) | _self_token(zf.shape[1])
         rel = relative_features(zf, torch.cat([zl.unsqueeze(1), zf], dim=1))
-        return self.head_follower(torch.cat([self.attn_follower(ents[:, 1:], ents, valid, rel), af], -1))[..., 0]
+        return q_head(self.head_follower, torch.cat([self.attn_follower(ents[:, 1:], ents, valid, rel), af], -1))[..., 0]
 
     def forward(self, zl: Tensor, zf: Tensor, fm: Tensor, al: Tensor, af: Tensor) -> tuple[Tensor, Tensor]:
         """Both branches on one embedding: Q_L (B,), Q_F (B, F)."""
@@ -377,7 +392,8 @@ class LeanQ(nn.Module):
         everyone = torch.cat([zl.unsqueeze(1), zf], dim=1)
         ctx_l = self.attn_leader(e_l, ents, ok, relative_features(zl.unsqueeze(1), everyone))[:, 0]
         ctx_f = self.attn_follower(ents[:, 1:], ents, ok | _self_token(zf.shape[1]), relative_features(zf, everyone))
-        return self.head_leader(torch.cat([ctx_l, al], -1))[:, 0], self.head_follower(torch.cat([ctx_f, af], -1))[..., 0]
+        return (q_head(self.head_leader, torch.cat([ctx_l, al], -1))[:, 0],
+                q_head(self.head_follower, torch.cat([ctx_f, af], -1))[..., 0])
 
 
 class LeanEagerSAC:
@@ -403,21 +419,30 @@ class LeanEagerSAC:
         return [self.leader, self.follower, self.q1, self.q2, self.t1, self.t2]
 
     def update(self, b: dict[str, Tensor]) -> dict[str, float]:
+        """One update; with cfg.bf16 the forward passes run under bf16 autocast (the Q outputs, the losses and the
+        optimiser steps in float32), as ours does: the reference for what bf16 rounding costs."""
         c = self.cfg
         fm, fmf = b["fm"], b["fm"].float()
         n_valid = fmf.sum().clamp(min=1.0)
         alpha = self.log_alpha.detach().exp()
+
+        def amp():
+            return torch.autocast("cpu", dtype=torch.bfloat16, enabled=c.bf16)
+
         with torch.no_grad():
-            a_l2, lp_l2 = squashed_sample(*self.leader(b["nzl"], b["nzf"], b["nfm"]))
-            a_f2, lp_f2 = squashed_sample(*self.follower(b["nzl"], b["nzf"], b["nfm"]))
-            a_f2 = a_f2 * b["nfm"].unsqueeze(-1)
-            t1_l, t1_f = self.t1(b["nzl"], b["nzf"], b["nfm"], a_l2, a_f2)
-            t2_l, t2_f = self.t2(b["nzl"], b["nzf"], b["nfm"], a_l2, a_f2)
+            with amp():
+                a_l2, lp_l2 = squashed_sample(*self.leader(b["nzl"], b["nzf"], b["nfm"]))
+                a_f2, lp_f2 = squashed_sample(*self.follower(b["nzl"], b["nzf"], b["nfm"]))
+                a_f2 = a_f2 * b["nfm"].unsqueeze(-1)
+                t1_l, t1_f = self.t1(b["nzl"], b["nzf"], b["nfm"], a_l2, a_f2)
+                t2_l, t2_f = self.t2(b["nzl"], b["nzf"], b["nfm"], a_l2, a_f2)
+            lp_l2, lp_f2 = lp_l2.float(), lp_f2.float()
             not_done = 1.0 - b["term"]
             y_l = b["rl"] * c.reward_scale_leader + c.gamma * not_done * (torch.min(t1_l, t2_l) - alpha[0] * lp_l2)
             y_f = b["rf"] * c.reward_scale_follower + c.gamma * not_done.unsqueeze(-1) * (torch.min(t1_f, t2_f) - alpha[1] * lp_f2)
-        q1_l, q1_f = self.q1(b["zl"], b["zf"], fm, b["al"], b["af"])
-        q2_l, q2_f = self.q2(b["zl"], b["zf"], fm, b["al"], b["af"])
+        with amp():
+            q1_l, q1_f = self.q1(b["zl"], b["zf"], fm, b["al"], b["af"])
+            q2_l, q2_f = self.q2(b["zl"], b["zf"], fm, b["al"], b["af"])
         loss_q_l = ((q1_l - y_l) ** 2).mean() + ((q2_l - y_l) ** 2).mean()
         loss_q_f = ((((q1_f - y_f) ** 2) * fmf).sum() + (((q2_f - y_f) ** 2) * fmf).sum()) / n_valid
         self.opt_critic.zero_grad()
@@ -427,11 +452,13 @@ class LeanEagerSAC:
 
         for p in self.critic_params:
             p.requires_grad_(False)
-        a_l, lp_l = squashed_sample(*self.leader(b["zl"], b["zf"], fm))
-        a_f, lp_f = squashed_sample(*self.follower(b["zl"], b["zf"], fm))
-        a_f = a_f * fm.unsqueeze(-1)
-        q_l = torch.min(self.q1.q_leader(b["zl"], b["zf"], fm, a_l, b["af"]), self.q2.q_leader(b["zl"], b["zf"], fm, a_l, b["af"]))
-        q_f = torch.min(self.q1.q_follower(b["zl"], b["zf"], fm, b["al"], a_f), self.q2.q_follower(b["zl"], b["zf"], fm, b["al"], a_f))
+        with amp():
+            a_l, lp_l = squashed_sample(*self.leader(b["zl"], b["zf"], fm))
+            a_f, lp_f = squashed_sample(*self.follower(b["zl"], b["zf"], fm))
+            a_f = a_f * fm.unsqueeze(-1)
+            q_l = torch.min(self.q1.q_leader(b["zl"], b["zf"], fm, a_l, b["af"]), self.q2.q_leader(b["zl"], b["zf"], fm, a_l, b["af"]))
+            q_f = torch.min(self.q1.q_follower(b["zl"], b["zf"], fm, b["al"], a_f), self.q2.q_follower(b["zl"], b["zf"], fm, b["al"], a_f))
+        lp_l, lp_f = lp_l.float(), lp_f.float()
         for p in self.critic_params:
             p.requires_grad_(True)
         loss_pi_l = (alpha[0] * lp_l - q_l).mean()
@@ -501,11 +528,16 @@ class LeanEagerSAC:
         return out
 
 
-def _one_update(ours: ACMASAC, b: dict, dtype: torch.dtype, seed: int, lean: bool) -> tuple[dict[str, float], dict[str, Tensor]]:
+def _one_update(ours: ACMASAC, b: dict, dtype: torch.dtype, seed: int, lean: bool,
+                bf16: bool | None = None) -> tuple[dict[str, float], dict[str, Tensor]]:
     """One update from ours' weights, with fresh optimisers, on batch b with the noise of `seed` (dropout off): by
-    ours (a copy, in `dtype`, bf16 autocast as configured) or by a LeanEagerSAC holding the same weights. Returns the
-    losses and every gradient it left, named as ours names its parameters (a critic tensor per twin, `name[t]`)."""
+    ours (a copy, in `dtype`) or by a LeanEagerSAC holding the same weights. `bf16` sets bf16 autocast (default:
+    ours as configured, lean off). Returns the losses and every gradient it left, named as ours names its
+    parameters (a critic tensor per twin, `name[t]`)."""
     ours = copy.deepcopy(ours).to(dtype)
+    if bf16 is None:
+        bf16 = ours.cfg.bf16 and not lean
+    ours.cfg = SACConfig(**{**ours.cfg.to_dict(), "bf16": bf16})
     ours._make_optimizers()
     b = {k: v.to(dtype) if v.is_floating_point() else v for k, v in b.items()}
     if lean:
@@ -565,36 +597,44 @@ def check_lean_equivalence(ours: ACMASAC, b: dict, dtype: torch.dtype = torch.fl
     return out
 
 
-def check_against_batch_noise(ours: ACMASAC, b: dict, other: dict, seed: int = 0) -> dict[str, float | str]:
-    """Ours (as configured: bf16) against the lean fp32 update on batch b, each loss and each gradient tensor (each
-    twin's apart) measured two ways: its error, |ours - lean| / |lean| (norms), and the spread that drawing
-    another batch gives it, |lean' - lean| / |lean| (lean on `other`, same weights and noise). A tensor passes when
-    its error is within BF16_RELATIVE of its own size or within BF16_NOISE_RATIO of its spread; `worst_score` is the
-    largest error / max(BF16_RELATIVE, BF16_NOISE_RATIO * spread) over the losses and tensors (<= 1 passes), with
-    its name, error and spread.
+def bf16_scores(reference: tuple[dict, dict], lean16: tuple[dict, dict], ours16: tuple[dict, dict]) -> dict[str, float]:
+    """Per loss and gradient tensor: ours' bf16 error against the fp32 reference over the error a plain bf16
+    implementation of the same update makes, err(ours16) / (BF16_FACTOR * err(lean16) + BF16_FLOOR), with
+    err(x) = |x - ref| / |ref| (norms). Each argument is (losses, gradients) as _one_update returns them."""
+    out = {}
+    for part in (0, 1):
+        ref, lb, ob = reference[part], lean16[part], ours16[part]
+        assert ref.keys() == lb.keys() == ob.keys(), sorted(set(ref) ^ set(ob))
+        for n, r in ref.items():
+            r, x, y = (torch.as_tensor(v).double() for v in (r, lb[n], ob[n]))
+            size = r.norm().clamp(min=1e-30)
+            out[n] = float((y - r).norm() / size) / (BF16_FACTOR * float((x - r).norm() / size) + BF16_FLOOR)
+    return out
 
-    Why both: most tensors come out a few percent off (bf16 keeps 8 significant bits and a gradient is rounded
-    thousands of times on its way), but a gradient made of small differences of large terms (the critic's attention
-    query weights, where the attention is near uniform) can be off by 20 to 40% of itself, while another batch moves
-    it by 100% or more; rounding that adds error e where a batch's spread is n adds (e / n)^2 of the variance a new
-    batch does. Tensors that barely move from batch to batch (the Q heads' last bias, the temperatures) are held to
-    the relative bound instead."""
-    l_ours, g_ours = _one_update(ours, b, torch.float32, seed, lean=False)
-    l_lean, g_lean = _one_update(ours, b, torch.float32, seed, lean=True)
-    l_other, g_other = _one_update(ours, other, torch.float32, seed, lean=True)
-    rows = {}
-    for k in l_lean:  # the losses, as scalars
-        size = max(abs(l_lean[k]), 1e-30)
-        rows[k] = (abs(l_ours[k] - l_lean[k]) / size, abs(l_other[k] - l_lean[k]) / size)
-    for n, g in g_lean.items():
-        norm = g.double().norm().clamp(min=1e-30)
-        rows[n] = (float((g_ours[n].double() - g.double()).norm() / norm), float((g_other[n].double() - g.double()).norm() / norm))
-    score = {n: err / max(BF16_RELATIVE, BF16_NOISE_RATIO * spread) for n, (err, spread) in rows.items()}
-    worst = max(score, key=score.get)
-    return {"worst_score": score[worst], "worst": worst, "worst_error": rows[worst][0], "worst_batch_spread": rows[worst][1],
-            "largest_error": max(err for err, _ in rows.values()),
-            "largest_error_of": max(rows, key=lambda n: rows[n][0]),
-            "tensors_past_relative": sum(err > BF16_RELATIVE for err, _ in rows.values()), "checked": len(rows)}
+
+def check_bf16_rounding(ours: ACMASAC, batches: list[dict], seed: int = 0) -> dict[str, float | str]:
+    """Ours in bf16 against the lean update in fp32, measured by what bf16 costs the lean update itself: on each
+    batch, one update each, same weights and noise (dropout off), of lean in fp32 (the reference), lean in bf16
+    (its forward passes under autocast, the Q outputs in fp32, as ours) and ours in bf16. Every loss and gradient
+    tensor of ours must be within BF16_FACTOR times lean-bf16's error plus BF16_FLOOR on every batch
+    (bf16_scores <= 1): ours may round differently, not worse. The fp32 checks (check_lean_equivalence) establish
+    that ours computes lean's update; this one, that bf16 adds no more to it than to a plain implementation."""
+    worst = {"worst_score": -1.0}
+    past_half = 0
+    for k, b in enumerate(batches):
+        runs = [_one_update(ours, b, torch.float32, seed, lean=lean, bf16=bf16)
+                for lean, bf16 in ((True, False), (True, True), (False, True))]
+        scores = bf16_scores(*runs)
+        past_half = max(past_half, sum(v > 0.5 for v in scores.values()))
+        name = max(scores, key=scores.get)
+        if scores[name] > worst["worst_score"]:
+            ref, lean16, ours16 = ({**r[0], **r[1]}[name] for r in runs)
+            ref, lean16, ours16 = (torch.as_tensor(x).double() for x in (ref, lean16, ours16))
+            size = max(float(ref.norm()), 1e-30)
+            worst = {"worst_score": scores[name], "worst": name, "worst_batch": k,
+                     "worst_error_ours": float((ours16 - ref).norm()) / size,
+                     "worst_error_lean_bf16": float((lean16 - ref).norm()) / size}
+    return {**worst, "past_half_most": past_half, "checked": len(scores), "batches": len(batches)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -660,21 +700,15 @@ class Variant:
         return n / wall
 
 
-BF16_RELATIVE = 0.05  # a bf16 loss or gradient tensor within 5% of lean fp32's (norms) ...
-BF16_NOISE_RATIO = 0.5  # ... or within half of what drawing another batch moves it (check_against_batch_noise)
 
 
-def _equivalence(ours_by_precision: dict[str, ACMASAC], plain: PlainEagerSAC, b: dict, other: dict) -> dict:
+def _equivalence(ours_by_precision: dict[str, ACMASAC], plain: PlainEagerSAC, b: dict, bf16_batches: list[dict]) -> dict:
     """The checks run before timing; refuses (returns None) when a baseline does not compute what ours does.
 
     fp32 and float64 are held to the algebra (every loss and gradient tensor within 1e-4 and 1e-6 of lean's,
     max-abs relative): that is the check that ours computes lean's update. bf16 runs the same code under autocast,
-    so its check is only that the rounding leaves the update what it was, and it cannot be the algebra's: a
-    gradient tensor made of small differences of large terms (the critic's attention query weights at near-uniform
-    attention) comes out 20 to 40% off lean's in max-abs terms. It is held to check_against_batch_noise instead
-    (each loss and gradient tensor within 5% of lean's, or within half of what another batch moves it); the
-    max-abs figures are printed beside it.
-    """
+    so its check is that rounding costs ours no more than it costs lean (check_bf16_rounding); the max-abs figures
+    against lean fp32 are printed beside it. A bf16 that fails is not timed (`bf16_refused`), fp32 still is."""
     out = {"plain_eval_outputs_max_abs_diff": check_same_computation(ours_by_precision["fp32"], plain, b)}
     tolerances = {"float64": 1e-6, "float32": 1e-4}
     for label, dtype in (("float64", torch.float64), ("float32", torch.float32)):
@@ -688,18 +722,18 @@ def _equivalence(ours_by_precision: dict[str, ACMASAC], plain: PlainEagerSAC, b:
             return None
     if "bf16" in ours_by_precision:
         diffs = check_lean_equivalence(ours_by_precision["bf16"], b, torch.float32)
-        noise = check_against_batch_noise(ours_by_precision["bf16"], b, other)
+        rounding = check_bf16_rounding(ours_by_precision["bf16"], bf16_batches)
         out["lean_max_rel_diff_bf16"] = max(diffs.values())
-        out["bf16_against_batch_noise"] = noise
-        print("lean baseline vs ours (bf16): " + ", ".join(f"{k} {v:.1e}" for k, v in diffs.items())
-              + f" (max-abs relative); norms: {noise['tensors_past_relative']} of {noise['checked']} losses and tensors "
-              f"past {BF16_RELATIVE:g} of their size, the largest {noise['largest_error']:.3f} ({noise['largest_error_of']}); "
-              f"worst against max({BF16_RELATIVE:g}, {BF16_NOISE_RATIO:g} x batch spread): {noise['worst']} off by "
-              f"{noise['worst_error']:.3f} where another batch moves it {noise['worst_batch_spread']:.3f}, score "
-              f"{noise['worst_score']:.2f} (tolerance 1)")
-        if not noise["worst_score"] <= 1.0:
-            print("ours (bf16) rounds the update by more than bf16's tolerance; refusing to compare", file=sys.stderr)
-            return None
+        out["bf16_rounding"] = rounding
+        out["bf16_refused"] = not rounding["worst_score"] <= 1.0
+        print("ours (bf16) vs lean (fp32): " + ", ".join(f"{k} {v:.1e}" for k, v in diffs.items())
+              + f" (max-abs relative); against what bf16 costs lean: worst {rounding['worst']}, ours off by "
+              f"{rounding['worst_error_ours']:.3f} where lean in bf16 is off by {rounding['worst_error_lean_bf16']:.3f}, "
+              f"score {rounding['worst_score']:.2f} (tolerance 1: ours' error <= {BF16_FACTOR:g} x lean-bf16's + "
+              f"{BF16_FLOOR:g}; batch {rounding['worst_batch'] + 1} of {rounding['batches']}); at most "
+              f"{rounding['past_half_most']} of {rounding['checked']} losses and tensors score over 0.5 on a batch")
+        if out["bf16_refused"]:
+            print("ours (bf16) rounds the update worse than bf16 rounds the lean one; bf16 is not timed", file=sys.stderr)
     print(f"plain baseline vs ours, eval-mode outputs (actions' mu/log_std, Q_L, Q_F; pair geometry off): max |diff| = "
           f"{out['plain_eval_outputs_max_abs_diff']:.1e}")
     if out["plain_eval_outputs_max_abs_diff"] > 1e-4:
@@ -751,15 +785,20 @@ def main(argv: list[str] | None = None) -> int:
     s5 = lambda: rep.sample(5, args.batch, 5, generator=gen)  # noqa: E731
     s1 = lambda: rep.sample(1, args.batch, 1, generator=gen)  # noqa: E731
 
-    checks = _equivalence({"fp32": ours32, **({"bf16": ours16} if with_bf16 else {})}, plain, s5(), s5())
+    checks = _equivalence({"fp32": ours32, **({"bf16": ours16} if with_bf16 else {})}, plain, s5(),
+                          [s5() for _ in range(BF16_CHECK_BATCHES)] if with_bf16 else [])
     if checks is None:
         return 1
+    with_bf16 = with_bf16 and not checks.get("bf16_refused", False)
 
     ours32_v = Variant("ours fp32", ours32.update, s5)
     ours16_v = Variant("ours bf16", ours16.update, s5) if with_bf16 else None
     lean_v = Variant("lean eager fp32 (baseline)", lean.update, s5)
     plain_v = Variant("plain eager fp32 (old baseline)", plain.update, s5)
-    variants = [v for v in (ours16_v, ours32_v, lean_v, plain_v) if v is not None]
+    # Context, not the bar: the lean update in bf16 too, so that what precision gives and what the implementation
+    # gives can be told apart
+    lean16_v = Variant("lean eager bf16 (context)", LeanEagerSAC(ours16.cfg).update, s5) if with_bf16 else None
+    variants = [v for v in (ours16_v, ours32_v, lean_v, plain_v, lean16_v) if v is not None]
     for v in variants:  # warm-up: allocator, oneDNN primitive caches, Adam state creation
         for _ in range(3):
             v.update(v.sample())
@@ -809,6 +848,8 @@ def main(argv: list[str] | None = None) -> int:
                       "baseline_updates_per_s": round(plain_v.rate, 3), "ratio": round(ratio_plain, 3),
                       "ratio_per_round": per_round(best, plain_v),
                       "updates_per_s_fp32": round(ours32_v.rate, 3), "updates_per_s_bf16": round(ours16_v.rate, 3) if ours16_v else None,
+                      "lean_bf16_updates_per_s": round(lean16_v.rate, 3) if lean16_v else None,
+                      "ratio_bf16_vs_lean_bf16": round(ours16_v.rate / lean16_v.rate, 3) if lean16_v else None,
                       "cpu_bf16_units": units,
                       "updates_per_cpu_s": {v.name: round(v.cpu_rate, 3) for v in variants},
                       "updates_per_s_1_follower": round(one.rate, 3),

@@ -217,7 +217,8 @@ class TwinLinear(nn.Module):
     def _affine(self, x: torch.Tensor) -> torch.Tensor:
         if self.weight.shape[-1] == 1:
             # One output (the Q values): multiply and sum, forward and backward about 2.5x faster on this CPU than
-            # the batched matrix-vector product, which runs at 1 to 2 GFLOP/s
+            # the batched matrix-vector product, which runs at 1 to 2 GFLOP/s. (Under bf16 autocast without fp32=True
+            # the product would promote to float32, where baddbmm gives bf16: more precise, not less.)
             return (x * self.weight.transpose(1, 2)).sum(-1, keepdim=True) + self.bias
         return torch.baddbmm(self.bias, x, self.weight)
 

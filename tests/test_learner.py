@@ -457,16 +457,26 @@ def test_update_equals_the_lean_baseline():
     assert max(bench.check_lean_equivalence(ours, b, torch.float32).values()) < 1e-4
 
 
-def test_the_batch_noise_check_measures_rounding_and_refuses_a_different_update():
-    """The benchmark's bf16 criterion, check_against_batch_noise: ours in fp32 is lean's update (score ~0), and an
-    update that is not lean's (a behaviour-cloning term lean does not have) is refused, far past the tolerance."""
+def test_the_bf16_scores_pass_rounding_like_lean_bf16s_and_refuse_a_larger_error():
+    """bf16_scores: ours' error over (BF16_FACTOR x lean-bf16's error + BF16_FLOOR), per tensor."""
+    bench = load_script("benchmarks/learner_throughput.py")
+    ref = ({"loss": 2.0}, {"w": torch.ones(8)})
+    lean16 = ({"loss": 2.1}, {"w": torch.ones(8) * 1.05})  # bf16 costs the plain update 5%
+    same = bench.bf16_scores(ref, lean16, lean16)
+    assert max(same.values()) == pytest.approx(0.05 / (bench.BF16_FACTOR * 0.05 + bench.BF16_FLOOR))
+    assert max(bench.bf16_scores(ref, lean16, ref).values()) == 0.0
+    scaled = bench.bf16_scores(ref, lean16, ({"loss": 2.1}, {"w": torch.ones(8) * 0.7}))  # a 30% wrong gradient
+    assert scaled["w"] > 1 and scaled["loss"] < 1
+
+
+def test_the_bf16_check_refuses_an_update_that_is_not_leans():
+    """check_bf16_rounding on the real networks (bf16 on any CPU: emulated where it has no bf16 units): an update
+    with a behaviour-cloning term lean does not have is refused on its actor tensors."""
     bench = load_script("benchmarks/learner_throughput.py")
     torch.manual_seed(0)
     rep = bench.filled_replay(64)
     gen = torch.Generator().manual_seed(2)
-    b, other = rep.sample(4, 32, 4, generator=gen), rep.sample(4, 32, 4, generator=gen)
-    same = bench.check_against_batch_noise(ACMASAC(SACConfig(profile="paper", batch_size=32)), b, other)
-    assert same["worst_score"] < 1e-3 and same["largest_error"] < 1e-4 and same["tensors_past_relative"] == 0
-    different = bench.check_against_batch_noise(ACMASAC(SACConfig(profile="paper", batch_size=32, bc_coef=0.1)), b, other)
-    assert different["worst_score"] > 4
-    assert different["worst"].startswith(("leader.", "follower.", "loss_pi"))  # the actor step is where BC enters
+    batches = [rep.sample(4, 32, 4, generator=gen)]
+    out = bench.check_bf16_rounding(ACMASAC(SACConfig(profile="paper", batch_size=32, bc_coef=0.1)), batches)
+    assert out["worst_score"] > 4 and out["batches"] == 1 and out["checked"] > 100
+    assert out["worst"].startswith(("leader.", "follower.", "loss_pi"))  # the actor step is where BC enters
