@@ -597,18 +597,22 @@ def check_lean_equivalence(ours: ACMASAC, b: dict, dtype: torch.dtype = torch.fl
     return out
 
 
+def _norm_error(x, ref) -> float:
+    """|x - ref| / |ref| in norms (scalars or tensors), in double precision."""
+    x, ref = torch.as_tensor(x).double(), torch.as_tensor(ref).double()
+    return float((x - ref).norm() / ref.norm().clamp(min=1e-30))
+
+
 def bf16_scores(reference: tuple[dict, dict], lean16: tuple[dict, dict], ours16: tuple[dict, dict]) -> dict[str, float]:
     """Per loss and gradient tensor: ours' bf16 error against the fp32 reference over the error a plain bf16
     implementation of the same update makes, err(ours16) / (BF16_FACTOR * err(lean16) + BF16_FLOOR), with
-    err(x) = |x - ref| / |ref| (norms). Each argument is (losses, gradients) as _one_update returns them."""
+    err = _norm_error. Each argument is (losses, gradients) as _one_update returns them."""
     out = {}
     for part in (0, 1):
         ref, lb, ob = reference[part], lean16[part], ours16[part]
         assert ref.keys() == lb.keys() == ob.keys(), sorted(set(ref) ^ set(ob))
         for n, r in ref.items():
-            r, x, y = (torch.as_tensor(v).double() for v in (r, lb[n], ob[n]))
-            size = r.norm().clamp(min=1e-30)
-            out[n] = float((y - r).norm() / size) / (BF16_FACTOR * float((x - r).norm() / size) + BF16_FLOOR)
+            out[n] = _norm_error(ob[n], r) / (BF16_FACTOR * _norm_error(lb[n], r) + BF16_FLOOR)
     return out
 
 
@@ -629,11 +633,8 @@ def check_bf16_rounding(ours: ACMASAC, batches: list[dict], seed: int = 0) -> di
         name = max(scores, key=scores.get)
         if scores[name] > worst["worst_score"]:
             ref, lean16, ours16 = ({**r[0], **r[1]}[name] for r in runs)
-            ref, lean16, ours16 = (torch.as_tensor(x).double() for x in (ref, lean16, ours16))
-            size = max(float(ref.norm()), 1e-30)
             worst = {"worst_score": scores[name], "worst": name, "worst_batch": k,
-                     "worst_error_ours": float((ours16 - ref).norm()) / size,
-                     "worst_error_lean_bf16": float((lean16 - ref).norm()) / size}
+                     "worst_error_ours": _norm_error(ours16, ref), "worst_error_lean_bf16": _norm_error(lean16, ref)}
     return {**worst, "past_half_most": past_half, "checked": len(scores), "batches": len(batches)}
 
 

@@ -190,6 +190,17 @@ def plot(doc: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def publish(doc: dict, md_path: Path, png_path: Path) -> None:
+    """The README's table (written and printed) and the PNG, from the JSON document."""
+    table = markdown_table(doc)
+    md_path.write_text(table)
+    try:
+        plot(doc, png_path)
+    except ImportError as exc:
+        print(f"no PNG: {exc}", flush=True)
+    print(table, end="", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", default="policies/pretrained/acmasac")
@@ -217,10 +228,7 @@ def main(argv: list[str] | None = None) -> int:
         if not jpath.exists():
             print(f"error: --render: {jpath} does not exist (fly the conditions first)", file=sys.stderr)
             return 2
-        doc = json.loads(jpath.read_text())
-        mpath.write_text(markdown_table(doc))
-        plot(doc, ppath)
-        print(markdown_table(doc), end="", flush=True)
+        publish(json.loads(jpath.read_text()), mpath, ppath)
         return 0
     doc = json.loads(jpath.read_text()) if jpath.exists() and not a.fresh else {}
     doc.update({"world": WORLD, "policy": a.policy, "episodes": a.episodes, "seed": a.seed, "speed": a.speed,
@@ -278,12 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     doc["missing"] = [{"loss": l_, "delay_ms": d} for l_, d in full if not have(l_, d)]
     doc["complete"] = not doc["missing"]
     jpath.write_text(json.dumps(doc, indent=2))
-    try:
-        plot(doc, ppath)
-    except ImportError as exc:
-        print(f"no PNG: {exc}", flush=True)
-    mpath.write_text(markdown_table(doc))
-    print(markdown_table(doc), end="", flush=True)
+    publish(doc, mpath, ppath)
     line = {"world": WORLD, "episodes": a.episodes, "complete": doc["complete"],
             "conditions": [{"loss": c["loss"], "delay_ms": c["delay_ms"], "sr": c["sr"], "fkr": c["fkr"]} for c in conds],
             "sim_mask_sr": {str(s["link_loss"]): s["mask"]["sr"] for s in doc["sim"]}}
